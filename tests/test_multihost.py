@@ -188,7 +188,7 @@ def scenario(hosts, tmp_path_factory):
     try:
         skewed = netns.faketime_env(SKEW_S)
     except netns.NetnsError as exc:
-        pytest.fail(f"{exc}; .ci/run installs it")
+        pytest.fail(f"{exc}; make test installs it")
     tmp = tmp_path_factory.mktemp("multihost")
     db = PoseDatabase.build(config.data_dir(), clips=STACK_DB_CLIPS, progress=False).save(
         tmp / "db.npz")

@@ -224,7 +224,7 @@ def test_the_viewer_is_a_service_with_figures(viewer, replay_stack):
 def page(viewer):
     """The viewer in headless Chromium; ``page.console_errors`` collects errors."""
     if not Path(CHROMIUM).exists():
-        pytest.skip(f"{CHROMIUM} is missing (Debian's chromium package; .ci/run installs it)")
+        pytest.skip(f"{CHROMIUM} is missing (Debian's chromium package; make test installs it)")
     from playwright.sync_api import sync_playwright
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
