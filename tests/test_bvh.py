@@ -1,6 +1,7 @@
 """BVH reader: every real clip, malformed files, gzip/plain/CRLF, BVH forward kinematics."""
 import csv
 import gzip
+import re
 
 import numpy as np
 import pytest
@@ -131,27 +132,71 @@ def test_malformed_files_name_the_line(tmp_path, edit, line, words):
     assert str(err).startswith(f"{path}:{line}: ")
 
 
-def test_random_damage_raises_only_bvh_error(tmp_path):
-    rng = np.random.default_rng(11)
-    pieces = ["{", "}", "JOINT", "End Site", "OFFSET", "CHANNELS", "3", "x", "MOTION", "\n",
-              "Frames:", "nan", "1e999", "\r\n", "ROOT", "Zrotation"]
+JOINT_NAMES = ("Hips", "Chest")
+FOREIGN = ["{", "}", "JOINT", "End Site", "OFFSET", "CHANNELS", "3", "x", "MOTION", "Frames:",
+           "nan", "1e999", "ROOT", "Zrotation"]
+
+
+def damaged_files():
+    """Every damage of SMALL that leaves no valid BVH file (``why``, text): each token
+    of the format has one place in the grammar, so a token deleted, a foreign token
+    inserted before any token or at the end, a character of a keyword, brace, number or
+    channel name replaced (by ``#``, ``é`` or NUL; in keywords and braces also by a
+    space or newline), or the file cut before its last value, is a defect.  Not
+    damage: whitespace in a number (``10`` -> ``1 `` is the number 1), a renamed joint
+    (names are free), a changed case in a channel name (read case-insensitively)."""
+    tokens = list(re.finditer(r"\S+", SMALL))
+    for m in tokens:
+        yield f"deleted {m[0]!r}", SMALL[:m.start()] + SMALL[m.end():]
+    for at in [m.start() for m in tokens] + [len(SMALL)]:
+        for piece in FOREIGN:
+            yield f"{piece!r} inserted at {at}", f"{SMALL[:at]}{piece} {SMALL[at:]}"
+    for m in tokens:
+        if m[0] in JOINT_NAMES:
+            continue
+        keyword = not re.fullmatch(r"[\d.]+|[XYZ](position|rotation)", m[0])
+        for k in range(m.start(), m.end()):
+            for c in ("#", "\xe9", "\x00", *((" ", "\n") if keyword else ())):
+                yield f"{SMALL[k]!r} of {m[0]!r} -> {c!r}", SMALL[:k] + c + SMALL[k + 1:]
+    for n in range(len(SMALL.rstrip())):
+        yield f"cut at {n}", SMALL[:n]
+
+
+def test_every_damaged_file_is_rejected_with_its_line(tmp_path):
     path = tmp_path / "damaged.bvh"
-    for _ in range(300):
-        text = list(SMALL)
-        for _ in range(rng.integers(1, 4)):
-            k = int(rng.integers(len(text)))
-            kind = rng.integers(3)
-            if kind == 0:
-                del text[k:k + int(rng.integers(1, 8))]
-            elif kind == 1:
-                text.insert(k, pieces[rng.integers(len(pieces))])
-            else:
-                text[k] = chr(int(rng.integers(256)))
-        path.write_bytes("".join(text).encode("latin-1"))
+    accepted, checked = [], 0
+    for why, text in damaged_files():
+        path.write_bytes(text.encode("latin-1"))
         try:
             load_bvh(path)
-        except BvhError:
-            pass
+        except BvhError as err:
+            # The line of the defect; one past the last line when something is missing.
+            assert 1 <= err.line <= text.count("\n") + 2 and str(err).startswith(
+                f"{path}:{err.line}: "), (why, str(err))
+        else:
+            accepted.append(why)
+        checked += 1
+    assert checked > 2000 and not accepted, accepted
+
+
+def test_damage_that_leaves_a_valid_file_is_read_as_written(tmp_path):
+    """What the reader cannot refuse, since the result is valid BVH: whitespace (the
+    hierarchy is read by tokens), a missing last newline, a renamed joint, other
+    digits.  It reads what the file says."""
+    clip = load_bvh(write(tmp_path, SMALL))
+    hierarchy, motion = SMALL.split("MOTION")
+    for text in (hierarchy.replace("  ", "\t").replace("\n", "\r\n") + "MOTION" + motion,
+                 re.sub(r"\s*([{}])\s*", r"\1", hierarchy) + "\nMOTION" + motion,
+                 SMALL.rstrip("\n")):
+        same = load_bvh(write(tmp_path, text))
+        assert same.joint_names == clip.joint_names and same.channels == clip.channels
+        assert np.array_equal(same.offsets, clip.offsets)
+        assert np.array_equal(same.frames, clip.frames)
+    renamed = load_bvh(write(tmp_path, SMALL.replace("Chest", "Ch#st")))
+    assert renamed.joint_names == ("Hips", "Ch#st")
+    digits = load_bvh(write(tmp_path, SMALL.replace("OFFSET 0 10 0", "OFFSET 0 1 0").replace(
+        " 40 ", " 47 ")))
+    assert digits.offsets[1].tolist() == [0.0, 1.0, 0.0] and digits.frames[1, 6] == 47.0
 
 
 def test_truncated_gzip_names_the_line_it_reached(tmp_path):
