@@ -31,19 +31,19 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-
-from common import config, quat, schema
-from common.recording import RecordingReader
-from common.skeleton import EVAL_INDEX, Skeleton, local_to_params
 from scipy.spatial import cKDTree
 
-from common.recording import read_messages
-from common.tracker import lookup, pipeline
+from common import config, quat, schema
+from common.recording import RecordingReader, read_messages
+from common.skeleton import EVAL_INDEX, Skeleton, local_to_params
+from common.tracker import lookup
 from common.tracker.database import PoseDatabase
 from common.tracker.energy import energy
+from common.tracker.factory import tracker_factory
 from common.tracker.features import heading_of, heading_quat
 from common.tracker.metrics import IN_VIEW_MIN
 from common.tracker.session import TrackingSession
+from common.tracker.variants import NAMES as VARIANTS
 
 DEFAULT_DIR = config.cache_dir() / "benchmark" / "recordings"
 
@@ -52,48 +52,22 @@ SWEEP_TAU1 = (1.15, 0.6, 0.3, 0.15)   # m
 SWEEP_TAU2 = (4.0, 2.0, 1.0, 0.6)     # rad
 
 
-class SelectSpy:
-    """Wraps ``lookup.select`` to keep the frame's ε(t) and Δ(t)."""
+class OracleLookup(lookup.LookupStage):
+    """Stage 4 with the truth: after t0 both hits are the database pose nearest the
+    truth of the frame being tracked (``truth``, set before it)."""
 
-    def __init__(self):
-        self.last: dict = {}
-        self._select = lookup.select
-
-    def __call__(self, eps, delta, tau1=lookup.TAU1, tau2=lookup.TAU2):
-        self.last = {"eps": eps, "delta": delta}
-        return self._select(eps, delta, tau1, tau2)
-
-
-class FusionSpy:
-    """Wraps ``pipeline.fuse`` to keep the last frame's inputs and result."""
-
-    def __init__(self):
-        self.last: dict = {}
-        self._fuse = pipeline.fuse
-
-    def __call__(self, x_db, x_last, x_s, obs, vis, solver, orient=None):
-        result = self._fuse(x_db, x_last, x_s, obs, vis, solver, orient)
-        self.last = {"x_db": x_db.copy(), "x_s": x_s.copy(), "obs": obs, "vis": vis,
-                     "which": result.which}
-        return result
-
-
-class OracleLookup:
-    """Stands in for one tracker's ``_lookups``: after t0 both hits are the database
-    pose nearest the truth of the frame being tracked (``truth``, set before it)."""
-
-    def __init__(self, tracker: pipeline.Tracker):
+    def __init__(self, adb, variant, **kwargs):
+        super().__init__(adb, variant, **kwargs)
         self.truth: schema.PoseMessage | None = None
-        self._lookups = tracker._lookups
-        self._tree = pose_tree(relative_joints(tracker.adb))
+        self._tree = pose_tree(relative_joints(adb))
 
-    def __call__(self, ext, centroid, heading, imu):
-        hit_o, hit_i, kind = self._lookups(ext, centroid, heading, imu)
-        if self.truth is None or hit_i is None:  # before t0: as the tracker does
-            return hit_o, hit_i, kind
+    def __call__(self, ext, centroid, heading, imu_quats=None) -> lookup.LookupResult:
+        found = super().__call__(ext, centroid, heading, imu_quats)
+        if self.truth is None or found.inertial is None:  # before t0: as the tracker does
+            return found
         _, index = self._tree.query(normalised_truth(self.truth).reshape(-1))
         hit = lookup.Hit(int(index), 0.0)
-        return hit, hit, "inertial"
+        return lookup.LookupResult(hit, hit, "inertial")
 
 
 def relative_joints(adb) -> np.ndarray:
@@ -137,29 +111,30 @@ def angle_gap(a: float, b: float) -> float:
     return abs((a - b + 180.0) % 360.0 - 180.0)
 
 
-def frame_row(model, spy: dict, result, truth: schema.PoseMessage) -> dict:
+def frame_row(model, result, truth: schema.PoseMessage) -> dict:
+    trace = result.trace
     xt = truth_params(truth)
-    vis, obs = spy["vis"], spy["obs"]
+    vis, obs = trace.visibility, trace.observation
     e_truth = energy(model, xt, vis.model_vertices, obs, vis.surface).value
     e_final = energy(model, result.params, vis.model_vertices, obs, vis.surface).value
     head_t = heading_deg(model, xt)
-    row = {"which": spy["which"], "lookup": result.lookup,
+    row = {"which": trace.which, "lookup": result.lookup,
            "truth_lower": e_truth < e_final,
-           "head_db": angle_gap(heading_deg(model, spy["x_db"]), head_t),
+           "head_db": angle_gap(heading_deg(model, trace.x_db), head_t),
            "head_final": angle_gap(heading_deg(model, result.params), head_t),
            "reach": joint_error(model, xt, truth)}
-    for name, params in (("final", result.params), ("x_db", spy["x_db"]), ("x_s", spy["x_s"])):
+    if trace.lookup.eps is not None:   # Eq. 8 chose in this frame
+        row.update(eps=trace.lookup.eps, delta=trace.lookup.delta)
+    for name, params in (("final", result.params), ("x_db", trace.x_db), ("x_s", trace.x_s_db)):
         row[name] = joint_error(model, params, truth)
         row[f"{name}_rel"] = joint_error(model, params, truth, relative=True)
     return row
 
 
-def diagnose(path: Path, adb_for, variant: str, oracle: bool = False) -> list[dict]:
+def diagnose(path: Path, db: PoseDatabase, variant: str, data: Path,
+             oracle: bool = False) -> list[dict]:
     reader = RecordingReader(path)
-    actor = Skeleton.from_meta(reader.meta["actor"])
-    adb = adb_for(actor)
-    spy, select = FusionSpy(), SelectSpy()
-    pipeline.fuse, lookup.select = spy, select
+    make = tracker_factory(Skeleton.from_meta(reader.meta["actor"]), db, variant, data)
     messages = []
     for key, _t, payload in reader:
         try:
@@ -168,27 +143,22 @@ def diagnose(path: Path, adb_for, variant: str, oracle: bool = False) -> list[di
             continue
     truth = {round(m.t, 6): m for m in messages
              if isinstance(m, schema.PoseMessage) and m.type == "truth"}
-    session, rows = None, []
-    try:
-        for m in messages:
-            if isinstance(m, schema.ImuBundle) and session is not None:
-                session.on_imu(m)
-            elif isinstance(m, schema.DepthFrame):
-                if session is None:
-                    tracker = pipeline.Tracker(actor, m.intrinsics(), adb, variant)
-                    session = TrackingSession(tracker, "diagnose")
-                    if oracle:
-                        tracker._lookups = OracleLookup(tracker)
-                spy.last, select.last = {}, {}
-                t = truth.get(round(m.t, 6))
-                if oracle:
-                    tracker._lookups.truth = t
-                _, result = session.on_depth(m)
-                if t is not None and t.in_view >= IN_VIEW_MIN and spy.last:
-                    rows.append({**frame_row(tracker.model, spy.last, result, t),
-                                 **select.last})
-    finally:
-        pipeline.fuse, lookup.select = spy._fuse, select._select
+    session, stage, rows = None, None, []
+    for m in messages:
+        if isinstance(m, schema.ImuBundle) and session is not None:
+            session.on_imu(m)
+        elif isinstance(m, schema.DepthFrame):
+            if session is None:
+                s = make.settings
+                stage = OracleLookup(make.adb, make.variant, tau1=s.tau1, tau2=s.tau2) \
+                    if oracle else None
+                session = TrackingSession(make(m.intrinsics(), stage), "diagnose")
+            t = truth.get(round(m.t, 6))
+            if stage is not None:
+                stage.truth = t
+            _, result = session.on_depth(m)
+            if t is not None and t.in_view >= IN_VIEW_MIN and result.trace.fusion is not None:
+                rows.append(frame_row(session.tracker.model, result, t))
     return rows
 
 
@@ -225,9 +195,10 @@ def sweep(rows: list[dict]) -> None:
             print(f"| {t1} | {t2} | {keep.mean():.0%} | {np.where(keep, opt, ine).mean():.0f} |")
 
 
-def coverage(path: Path, db: PoseDatabase) -> str:
+def coverage(path: Path, db: PoseDatabase, data: Path) -> str:
     """Mean and p90 distance (mm) from each truth frame to its best database pose."""
-    adb = db.for_actor(Skeleton.from_meta(RecordingReader(path).meta["actor"]))
+    adb = tracker_factory(Skeleton.from_meta(RecordingReader(path).meta["actor"]), db, "hdb",
+                          data).adb
     rel = relative_joints(adb)
     tree = pose_tree(rel)
     gaps = []
@@ -243,21 +214,23 @@ def coverage(path: Path, db: PoseDatabase) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("recordings", nargs="*", type=Path)
-    ap.add_argument("--variant", default="hdb", choices=pipeline.VARIANTS)
+    ap.add_argument("--variant", default="hdb", choices=VARIANTS)
     ap.add_argument("--sweep", action="store_true", help="also sweep Eq. 8's thresholds")
     ap.add_argument("--coverage", action="store_true",
                     help="only the database coverage floor per sequence")
     ap.add_argument("--oracle", action="store_true",
                     help="track with the best database pose as the lookups' hit")
+    ap.add_argument("--data", help="data folder (default: $FUSEPOSE_DATA or ../shared/data)")
     args = ap.parse_args()
     recs = args.recordings or sorted(DEFAULT_DIR.glob("*.rec"))
     if not recs:
         raise SystemExit("no recordings (run bench/benchmark.py first, or name them)")
-    db = PoseDatabase.load_or_build()
+    data = config.data_dir(args.data)
+    db = PoseDatabase.load_or_build(data=data)
     if args.coverage:
         print("| sequence | best database pose, mean (mm) | p90 (mm) |\n|---|---|---|")
         for rec in recs:
-            print(coverage(rec, db), flush=True)
+            print(coverage(rec, db, data), flush=True)
         return
     every = []
     print("| sequence | final | final rel. | X^DB | X^DB rel. | X_S^DB | X_S^DB rel. | reach "
@@ -265,7 +238,7 @@ def main() -> None:
           "| of these E(truth) < E(final) | X^last wins |")
     print("|" + "---|" * 14)
     for rec in recs:
-        rows = diagnose(rec, db.for_actor, args.variant, args.oracle)
+        rows = diagnose(rec, db, args.variant, data, args.oracle)
         every += rows
         print(summary(rec.stem, rows), flush=True)
     if args.sweep:

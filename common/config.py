@@ -5,6 +5,9 @@ import os
 from pathlib import Path
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
+# The embedded default: the clip `fusepose demo` and the synthetic gateways play, and the
+# actor the tracker assumes when given none (CMU 05_02, a dance with expressive arms).
+DEFAULT_CLIP = "cmu_mb/05/05_02.bvh.gz"
 
 
 class DataError(RuntimeError):
@@ -27,3 +30,11 @@ def cache_dir(option: str | os.PathLike | None = None) -> Path:
     path = Path(chosen) if chosen else PROJECT_ROOT / ".cache"
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+def resolve_bvh(name: str, data: Path) -> Path:
+    """An existing path, or one relative to the data folder's mocap/ (``.bvh.gz`` optional)."""
+    for candidate in (Path(name), data / "mocap" / name, data / "mocap" / (name + ".bvh.gz")):
+        if candidate.is_file():
+            return candidate
+    raise FileNotFoundError(f"no BVH file {name!r} (nor under {data / 'mocap'})")

@@ -6,9 +6,17 @@ others'): the synthetic depth gateway and the synthetic IMU gateway (same
 clip, same seed), and the tracker.  The demo process itself is the console
 view: it subscribes to poses and truth and prints, every second, the pose
 rate, the capture → pose latency, the mean joint error against truth
-(poses matched with truth by ``t``), the state and the lookups used.  It
-stops after ``--seconds`` of poses or on Ctrl-C, terminates its children and
-waits for them.  The children's logs go to the cache folder's ``demo/logs``.
+(poses matched with truth by ``t``), the state and the lookups used.
+
+Set-up is waited for and shown, never measured: the pose database (built on
+the first run), then the tracker's own set-up (actor, database, factory and
+the warm-up that compiles every kernel: its log's "set-up:" lines are echoed
+while the demo waits), then the first "tracking" pose (the t0 alignment).
+Only then do the ``--seconds`` of the measuring window start.  It stops after
+them or on Ctrl-C, terminates its children and waits for them.  Exit status
+1 only when something failed: a child exited, the tracker was not ready or
+not tracking within its bound, or a child did not exit cleanly.  The
+children's logs go to the cache folder's ``demo/logs``.
 
 ``fusepose demo --offline`` is the former demo: synthesise a recording of the
 default clip and summarise it, without network.
@@ -25,19 +33,23 @@ from pathlib import Path
 import numpy as np
 
 from common import config, schema
+from common.config import DEFAULT_CLIP
 from common.rec_info import summarize
 from common.service import LatencyWindow, Service, ServiceStopped
 from common.tracker.metrics import joint_errors
 from common.transport import (Keys, TransportError, free_port, loopback_args, loopback_config,
                               query_json)
-from services.synth import SynthError, resolve_bvh, synthesize
+from services.synth import SynthError, synthesize
 
-DEFAULT_CLIP = "cmu_mb/05/05_02.bvh.gz"
 LIVE_SECONDS = 20.0
 OFFLINE_SECONDS = 5.0
 SEED = 0
 TRACKER_ID = "tracker0"
-START_BOUND_S = 90.0     # children up and a first pose (numba caches cold: compiling)
+# A fresh machine builds the database and compiles every kernel before the tracker is
+# ready (minutes on two cores); the demo waits that long, saying what it waits for.
+READY_BOUND_S = 900.0
+TRACKING_BOUND_S = 30.0  # ready -> the first "tracking" pose (the t0 alignment)
+POLL_S = 0.5
 STOP_BOUND_S = 10.0      # a child still running this long after SIGTERM is killed
 TRUTH_KEEP_S = 5.0       # truth messages kept for matching with poses
 CHILDREN = ("depth", "imu", "tracker")
@@ -73,7 +85,7 @@ def offline(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     print(f"synthesising {seconds:.1f} s of {DEFAULT_CLIP} -> {out}")
     try:
-        report = synthesize(resolve_bvh(DEFAULT_CLIP, data), out, data=data, seed=1,
+        report = synthesize(config.resolve_bvh(DEFAULT_CLIP, data), out, data=data, seed=1,
                             seconds=seconds, preview=out.parent / "preview")
     except SynthError as exc:
         print(f"fusepose demo: {exc}", file=sys.stderr)
@@ -105,9 +117,19 @@ class Children:
         """The name of a child that exited, if any."""
         return next((n for n, p in self.procs.items() if p.poll() is not None), None)
 
+    def last_line(self, name: str, containing: str) -> str:
+        """The newest line of a child's log holding ``containing``, from there on."""
+        for line in reversed(self._lines(name)):
+            at = line.find(containing)
+            if at >= 0:
+                return line[at:]
+        return ""
+
+    def _lines(self, name: str) -> list[str]:
+        return (self.logs / f"{name}.log").read_text(errors="replace").splitlines()
+
     def log_tail(self, name: str, lines: int = 15) -> str:
-        text = (self.logs / f"{name}.log").read_text(errors="replace").splitlines()
-        return "\n".join(text[-lines:])
+        return "\n".join(self._lines(name)[-lines:])
 
     def stop(self) -> dict[str, int]:
         for p in self.procs.values():
@@ -186,13 +208,17 @@ class Console:
                 f"p99 {s['p99_ms']:.1f} max {s['max_ms']:.1f} ms; mean joint error {error}")
 
 
-def _tracker_stats(svc: Service) -> dict:
+def _tracker_info(svc: Service) -> dict:
     key = svc.keys.info(TRACKER_ID)
     try:
-        reply = query_json(svc.session, key, timeout=2.0).get(key, {})
+        return query_json(svc.session, key, timeout=2.0).get(key, {})
     except TransportError:
         return {}
-    return {**reply.get("stats", {}), "uptime_s": reply.get("uptime_s")}
+
+
+def _tracker_stats(svc: Service) -> dict:
+    reply = _tracker_info(svc)
+    return {**reply.get("stats", {}), "uptime_s": reply.get("uptime_s")} if reply else {}
 
 
 def _tracker_summary(stats: dict, start: dict) -> str:
@@ -216,11 +242,13 @@ def live(args: argparse.Namespace) -> int:
     from common.tracker.database import DatabaseError, PoseDatabase, default_path
     data = config.data_dir(args.data)
     seconds = LIVE_SECONDS if args.seconds is None else args.seconds
+    began = time.monotonic()
     try:
         PoseDatabase.load_or_build(data=data)  # once here, with a progress bar, not in the tracker
     except DatabaseError as exc:
         print(f"fusepose demo: {exc}", file=sys.stderr)
         return 2
+    print(f"set-up: pose database ready after {time.monotonic() - began:.1f} s")
     logs = config.cache_dir() / "demo" / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     ports = {name: free_port() for name in ("view", *CHILDREN)}
@@ -232,7 +260,7 @@ def live(args: argparse.Namespace) -> int:
     view = loopback_config(listen=ports["view"], connect=[ports[n] for n in CHILDREN])
     try:
         with Service("demo", "demo", view) as svc:
-            status = _watch(svc, children, seconds)
+            status = _watch(svc, children, seconds, began)
     except ServiceStopped:
         status = 0
     finally:
@@ -242,15 +270,80 @@ def live(args: argparse.Namespace) -> int:
     return status if not bad else max(status, 1)
 
 
-def _watch(svc: Service, children: Children, seconds: float) -> int:
+class SetupFailed(RuntimeError):
+    """A child died, or the stack did not come up within its bound."""
+
+
+def _watch(svc: Service, children: Children, seconds: float, began: float) -> int:
     keys: Keys = svc.keys
     poses = svc.subscribe(keys.pose(TRACKER_ID), capacity=4096, decode=schema.decode_pose)
     truths = svc.subscribe(keys.truth("*"), capacity=4096, decode=schema.decode_pose)
+    try:
+        ready = _wait_ready(svc, children, began)
+        print(_setup_line(ready, time.monotonic() - began))
+        _wait_tracking(svc, children, poses, began)
+    except SetupFailed as exc:
+        print(f"fusepose demo: {exc}", file=sys.stderr)
+        return 1
+    truths.drain()
+    return _measure(svc, children, poses, truths, seconds)
+
+
+def _check_children(children: Children) -> None:
+    dead = children.failed()
+    if dead is not None:
+        raise SetupFailed(f"the {dead} process exited; its log ends with:\n"
+                          f"{children.log_tail(dead)}")
+
+
+def _wait_ready(svc: Service, children: Children, began: float) -> dict:
+    """The tracker's info once it announced itself (set-up done, kernels compiled),
+    printing what it is doing every few seconds meanwhile."""
+    shown = ""
+    while svc.sleep(POLL_S):
+        _check_children(children)
+        info = _tracker_info(svc)
+        if info:
+            return info
+        step = children.last_line("tracker", "set-up:")
+        waited = time.monotonic() - began
+        if step and step != shown:
+            shown = step
+            print(f"{waited:6.1f} s  waiting for the tracker: {step}", flush=True)
+        if waited > READY_BOUND_S:
+            raise SetupFailed(f"the tracker was not ready within {READY_BOUND_S:.0f} s")
+    raise ServiceStopped("interrupted")
+
+
+def _wait_tracking(svc: Service, children: Children, poses, began: float) -> None:
+    """Until the first pose in state "tracking" (t0 done)."""
+    since = time.monotonic()
+    while svc.sleep(POLL_S):
+        _check_children(children)
+        got = poses.drain()
+        if any(d.msg.state == "tracking" for d in got):
+            print(f"{time.monotonic() - began:6.1f} s  first tracking pose on "
+                  f"{svc.keys.pose(TRACKER_ID)}: measuring", flush=True)
+            return
+        if time.monotonic() - since > TRACKING_BOUND_S:
+            states = Counter(d.msg.state for d in got)
+            raise SetupFailed(f"no tracking pose within {TRACKING_BOUND_S:.0f} s of the "
+                              f"tracker being ready (last second: {dict(states) or 'no poses'})")
+    raise ServiceStopped("interrupted")
+
+
+def _setup_line(info: dict, waited: float) -> str:
+    setup = info.get("config", {}).get("setup_s", {})
+    warm = info.get("config", {}).get("warm_up", {})
+    steps = ", ".join(f"{k.replace('_', ' ')} {v:.1f} s" for k, v in setup.items())
+    return (f"{waited:6.1f} s  tracker ready (set-up: {steps}; warm-up tracked "
+            f"{warm.get('frames', 0)} frames, every kernel compiled)")
+
+
+def _measure(svc: Service, children: Children, poses, truths, seconds: float) -> int:
     console = Console()
-    began = time.monotonic()
-    first: float | None = None
-    start: dict = {}
-    tick = began
+    first = tick = time.monotonic()
+    start = _tracker_stats(svc)
     while svc.sleep(max(0.0, tick + 1.0 - time.monotonic())):
         now = time.monotonic()
         span, tick = now - tick, now
@@ -259,17 +352,9 @@ def _watch(svc: Service, children: Children, seconds: float) -> int:
             print(f"fusepose demo: the {dead} process exited; its log ends with:\n"
                   f"{children.log_tail(dead)}", file=sys.stderr)
             return 1
-        got = poses.drain()
-        if got and first is None:
-            first, start = now, _tracker_stats(svc)
-            print(f"first pose after {now - began:.1f} s on {keys.pose(TRACKER_ID)}")
-        print(console.line(now - began, got, truths.drain(), span), flush=True)
-        if first is None and now - began > START_BOUND_S:
-            print(f"fusepose demo: no pose within {START_BOUND_S:.0f} s", file=sys.stderr)
-            return 1
-        if first is not None and seconds > 0 and now - first >= seconds:
+        print(console.line(now - first, poses.drain(), truths.drain(), span), flush=True)
+        if seconds > 0 and now - first >= seconds:
             break
-    if first is not None:
-        print(console.summary(time.monotonic() - first))
-        print(_tracker_summary(_tracker_stats(svc), start))
+    print(console.summary(time.monotonic() - first))
+    print(_tracker_summary(_tracker_stats(svc), start))
     return 0

@@ -19,9 +19,10 @@ from common import config, schema
 from common.recording import RecordingError, RecordingReader, RecordingWriter
 from common.skeleton import EVAL_JOINTS, Skeleton
 from common.tracker.database import DatabaseError, PoseDatabase
+from common.tracker.factory import TrackerBuildError, TrackerFactory, tracker_factory
 from common.tracker.metrics import IN_VIEW_MIN, SequenceErrors, joint_errors
-from common.tracker.pipeline import VARIANTS, Tracker
 from common.tracker.session import TrackingSession
+from common.tracker.variants import NAMES as VARIANTS
 
 PLOT_JOINTS = ("Head", "LeftHand", "RightHand", "LeftForeArm", "RightForeArm",
                "LeftFoot", "RightFoot", "LeftLeg", "RightLeg", "Spine1")
@@ -48,7 +49,7 @@ def _poses_path(arg: str, rec: Path, many: bool) -> Path:
 WARM_UP_FRAMES = 20
 
 
-def warm_up(reader: RecordingReader, adb, actor, variant: str) -> None:
+def warm_up(reader: RecordingReader, make: TrackerFactory) -> None:
     """Track the first frames once with a throwaway tracker, so the timed run measures
     the pipeline, not numba's compilation."""
     session, frames = None, 0
@@ -59,7 +60,7 @@ def warm_up(reader: RecordingReader, adb, actor, variant: str) -> None:
             continue
         if isinstance(msg, schema.DepthFrame):
             if session is None:
-                session = TrackingSession(Tracker(actor, msg.intrinsics(), adb, variant), "warm-up")
+                session = TrackingSession(make(msg.intrinsics()), "warm-up")
             session.on_depth(msg)
             frames += 1
             if frames >= WARM_UP_FRAMES:
@@ -68,22 +69,25 @@ def warm_up(reader: RecordingReader, adb, actor, variant: str) -> None:
             session.on_imu(msg)
 
 
-def track_recording(path: Path, db: PoseDatabase, variant: str,
+def track_recording(path: Path, db: PoseDatabase, variant: str, data: Path,
                     poses_out: Path | None = None) -> dict:
     reader = RecordingReader(path)
     if "actor" not in reader.meta:
         raise RecordingError(f"{path}: its meta has no actor skeleton (DESIGN §6), "
                              "so there is nothing to fit the body model to")
     actor = Skeleton.from_meta(reader.meta["actor"])
-    adb = db.for_actor(actor)
-    warm_up(reader, adb, actor, variant)
+    make = tracker_factory(actor, db, variant, data)
+    warm_up(reader, make)
     counters = schema.RejectCounter()
     session = None
     truth: dict[float, schema.PoseMessage] = {}
     tracked: list[tuple[schema.PoseMessage, object]] = []
     pipeline_s = 0.0
-    writer = RecordingWriter(poses_out, {**reader.meta, "tracker_variant": variant,
-                                         "tracked_from": path.name}) if poses_out else None
+    source = f"eval-{variant}"
+    writer = RecordingWriter(poses_out, {
+        **reader.meta, "tracker_variant": variant, "tracked_from": path.name,
+        "trackers": {source: {"actor": actor.to_meta(), "variant": variant}},
+    }) if poses_out else None
     try:
         for key, t_recv, payload in reader:
             try:
@@ -95,15 +99,14 @@ def track_recording(path: Path, db: PoseDatabase, variant: str,
                     session.on_imu(msg)
             elif isinstance(msg, schema.DepthFrame):
                 if session is None:
-                    tracker = Tracker(actor, msg.intrinsics(), adb, variant)
-                    session = TrackingSession(tracker, source=f"eval-{variant}",
+                    session = TrackingSession(make(msg.intrinsics()), source=source,
                                               clock=lambda: t_recv)
                 began = time.perf_counter()
                 pose, result = session.on_depth(msg)
                 pipeline_s += time.perf_counter() - began
                 tracked.append((pose, result))
                 if writer is not None:
-                    writer.write(f"fusepose/pose/eval-{variant}", t_recv, schema.encode(pose))
+                    writer.write(f"fusepose/pose/{source}", t_recv, schema.encode(pose))
             elif msg.type == "truth":
                 truth[round(msg.t, 6)] = msg
     finally:
@@ -127,15 +130,15 @@ def _score(path, variant, tracked, truth, pipeline_s, counters) -> dict:
     states = Counter(p.state for p, _, _ in pairs)
     stages = defaultdict(list)
     for _, r, _ in pairs:
-        for name, s in r.timings.items():
-            stages[name].append(s)
+        for name, ms in r.timings_ms.items():
+            stages[name].append(ms)
     n = len(tracked)
     return {"sequence": path.stem, "recording": str(path), "variant": variant,
             **seq.summary(), "frames_total": n,
             "lookup_share": {k: v / len(pairs) for k, v in sorted(lookups.items())},
             "states": dict(sorted(states.items())),
             "fps": n / pipeline_s if pipeline_s > 0 else 0.0,
-            "stage_ms": {k: float(np.mean(v) * 1000) for k, v in stages.items()},
+            "stage_ms": {k: float(np.mean(v)) for k, v in stages.items()},
             "rejected": counters.snapshot()["rejected"], "_errors": seq}
 
 
@@ -177,11 +180,11 @@ def main(args: argparse.Namespace) -> int:
     for rec in map(Path, args.recordings):
         out = _poses_path(args.poses_out, rec, many) if args.poses_out else None
         try:
-            r = track_recording(rec, db, args.variant, out)
+            r = track_recording(rec, db, args.variant, data, out)
         except RecordingError as exc:  # its message names the file already
             print(f"fusepose eval: {exc}", file=sys.stderr)
             return 2
-        except ValueError as exc:
+        except (TrackerBuildError, ValueError) as exc:
             print(f"fusepose eval: {rec}: {exc}", file=sys.stderr)
             return 2
         results.append(r)

@@ -109,10 +109,8 @@ def _resolution(text: str | None, default: tuple[int, int]) -> tuple[int, int]:
 
 def _rig(args, settings, imu=None):
     from common.sources.synthetic import live_rig
-    from services.demo import DEFAULT_CLIP
-    from services.synth import resolve_bvh
     data = config.data_dir(args.data)
-    return live_rig(resolve_bvh(args.bvh or DEFAULT_CLIP, data), data, seed=args.seed,
+    return live_rig(config.resolve_bvh(args.bvh or config.DEFAULT_CLIP, data), data, seed=args.seed,
                     settings=settings, imu=imu)
 
 

@@ -54,14 +54,6 @@ class SynthReport:
                 f"{self.mb_per_minute:.0f} MB per minute")
 
 
-def resolve_bvh(name: str, data: Path) -> Path:
-    """An existing path, or one relative to the data folder's mocap/ (``.bvh.gz`` optional)."""
-    for candidate in (Path(name), data / "mocap" / name, data / "mocap" / (name + ".bvh.gz")):
-        if candidate.is_file():
-            return candidate
-    raise FileNotFoundError(f"no BVH file {name!r} (nor under {data / 'mocap'})")
-
-
 def _bvh_label(path: Path, data: Path) -> str:
     try:
         return path.resolve().relative_to((data / "mocap").resolve()).as_posix()
@@ -123,7 +115,7 @@ def synthesize(bvh: Path, output: Path, *, data: Path, seed: int = 0,
 def main(args: argparse.Namespace) -> int:
     data = config.data_dir(args.data)
     try:
-        report = synthesize(resolve_bvh(args.bvh, data), Path(args.output), data=data,
+        report = synthesize(config.resolve_bvh(args.bvh, data), Path(args.output), data=data,
                             seed=args.seed, start=args.start, seconds=args.seconds,
                             fps=args.fps, preview=Path(args.preview) if args.preview else None)
     except (SynthError, SensorModelError) as exc:

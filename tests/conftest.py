@@ -12,3 +12,21 @@ def replay_stack(tmp_path_factory):
     stack = ReplayStack(tmp_path_factory.mktemp("replay-stack")).start()
     yield stack
     stack.stop()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def tracker_kernels_compiled():
+    """The tracker's warm-up once in this process, before any test starts a tracker
+    service: each service compiles every kernel before it announces itself, which on
+    a fresh checkout (empty numba cache) takes longer than a test's hang bound; the
+    services then load the compiled kernels from numba's on-disk cache."""
+    from common import config
+    from common.motion import load_motion
+    from common.tracker.database import PoseDatabase
+    from common.tracker.factory import tracker_factory
+    from common.tracker.warm_up import warm_up
+
+    data = config.data_dir()
+    db = PoseDatabase.build(data, clips=["07_01"], progress=False)
+    actor = load_motion(config.resolve_bvh(config.DEFAULT_CLIP, data)).skeleton
+    warm_up(tracker_factory(actor, db, "hdbi", data), data)

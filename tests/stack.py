@@ -17,16 +17,17 @@ from pathlib import Path
 
 from clients.api import PoseClient
 from common import config
-from common.recording import RecordingReader
-from common.skeleton import Skeleton
 from common.tracker.database import PoseDatabase
 from common.transport import free_port, loopback_args
-from services.eval import warm_up
 
 ROOT = Path(__file__).resolve().parent.parent
 HANG_BOUND_S = 45.0   # a bound on a hang (start-up, cold caches), not a performance figure
 STACK_CLIP = "cmu_mb/05/05_02.bvh.gz"   # the demo's dance: arms away from the body
-STACK_DB_CLIPS = ["05_02", "05_03", "01_01"]
+# The dancer's other takes (CMU subject 5) and a playground clip; the clip tracked,
+# 05_02, is held out (docs/database.md), as from the demo's full database.
+STACK_DB_CLIPS = ["05_01", "05_03", "05_04", "05_05", "05_06", "05_07", "05_08", "05_09", "05_10",
+                  "05_12", "05_13", "05_14", "05_15", "05_16", "05_17", "05_18", "05_19", "05_20",
+                  "01_01"]
 STACK_SECONDS = 4.0
 TRACKER = "trk"
 
@@ -94,12 +95,6 @@ class ReplayStack:
         synth_recording(self.recording)
         db = PoseDatabase.build(config.data_dir(), clips=STACK_DB_CLIPS, progress=False)
         db.save(self.db)
-        # Compile the tracker's numba kernels here, into numba's on-disk cache: on a
-        # fresh checkout the tracker child would otherwise spend its first frame
-        # (tens of seconds on two busy cores) compiling them.
-        reader = RecordingReader(self.recording)
-        actor = Skeleton.from_meta(reader.meta["actor"])
-        warm_up(reader, db.for_actor(actor), actor, "hdb")
         self.procs.start("router", "router", net=["--prefix", self.prefix, *loopback_args(
             listen=self.port, shared_memory=False)])
         self.procs.start("tracker", "tracker", "--id", TRACKER, "--db", str(self.db),

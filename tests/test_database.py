@@ -202,11 +202,11 @@ def test_visible_centroid_kernel_against_reference(body, actor):
     assert np.linalg.norm(loose - out, axis=1).max() > 0.005
 
 
-def test_bad_actor_is_refused(small_db):
+def test_bad_actor_is_refused(small_db, body):
     class Bad:
         offsets = np.zeros((3, 3))
     with pytest.raises(DatabaseError, match="offsets"):
-        small_db.for_actor(Bad())
+        small_db.for_actor(Bad(), body)
 
 
 def test_heading_of_a_turned_database_pose(adb):

@@ -25,7 +25,7 @@ from common.sources.replay import ReplaySource
 from common.sources.synthetic import LoopingRig, clip_anchor, live_rig
 from common.synthetic import RigSettings
 from common.transport import free_port, loopback_args, loopback_config, query_json
-from services.demo import DEFAULT_CLIP
+from common.config import DEFAULT_CLIP
 from services.synth import synthesize
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -16,6 +16,7 @@ from common.recording import RecordingReader
 from common.sensors import BONE_AXIS, IMU_NAMES, virtual_sensors
 from common.skeleton import DOF_NAMES, DOF_TRANSLATION, N_PARAMS, Skeleton
 from common.tracker.database import PoseDatabase
+from common.tracker.factory import tracker_factory
 from common.tracker.energy import (EnergyError, PoseModel, correspond, energy, energy_fixed,
                                    observe, orientation_targets)
 from common.tracker.optimize import Solver
@@ -234,9 +235,10 @@ def recording(tmp_path_factory):
     return out
 
 
-def track(path, adb_of, variant, settings=TrackerSettings()):
+def track(path, db, variant, settings=TrackerSettings()):
     reader = RecordingReader(path)
-    actor = Skeleton.from_meta(reader.meta["actor"])
+    make = tracker_factory(Skeleton.from_meta(reader.meta["actor"]), db, variant,
+                           config.data_dir(), settings)
     session, params, states = None, [], []
     for _, _, payload in reader:
         msg = schema.decode(payload)
@@ -244,8 +246,7 @@ def track(path, adb_of, variant, settings=TrackerSettings()):
             session.on_imu(msg)
         elif isinstance(msg, schema.DepthFrame):
             if session is None:
-                tracker = Tracker(actor, msg.intrinsics(), adb_of(actor), variant, settings)
-                session = TrackingSession(tracker, "test")
+                session = TrackingSession(make(msg.intrinsics()), "test")
             _, result = session.on_depth(msg)
             params.append(result.params.copy())
             states.append(result.state)
@@ -254,9 +255,9 @@ def track(path, adb_of, variant, settings=TrackerSettings()):
 
 def test_hdbi_without_weight_is_hdb_and_with_weight_differs(recording):
     db = PoseDatabase.build(config.data_dir(), progress=False, clips=DB_CLIPS)
-    hdb, states = track(recording, db.for_actor, "hdb")
-    off, _ = track(recording, db.for_actor, "hdbi", TrackerSettings(orient_weight=0.0))
-    on, _ = track(recording, db.for_actor, "hdbi")
+    hdb, states = track(recording, db, "hdb")
+    off, _ = track(recording, db, "hdbi", TrackerSettings(orient_weight=0.0))
+    on, _ = track(recording, db, "hdbi")
     assert states.count("tracking") > 10   # the alignment was made: the term was in use
     np.testing.assert_array_equal(off, hdb)
     tracking = np.array([s == "tracking" for s in states])

@@ -122,7 +122,7 @@ def clip_recording(tmp_path_factory):
 
 def test_real_clip_tracks_under_a_loose_bound(small_db, clip_recording):
     db, _ = small_db
-    r = track_recording(clip_recording, db, "hdb")
+    r = track_recording(clip_recording, db, "hdb", config.data_dir())
     assert r["frames"] > 60
     # A small database and a short clip: a loose bound that a broken stage fails.
     assert r["mean_mm"] < 120.0
@@ -134,7 +134,7 @@ def test_real_clip_tracks_under_a_loose_bound(small_db, clip_recording):
 @pytest.mark.parametrize("variant", [v for v in VARIANTS if v != "hdb"])
 def test_every_variant_tracks(small_db, clip_recording, variant):
     db, _ = small_db
-    r = track_recording(clip_recording, db, variant)
+    r = track_recording(clip_recording, db, variant, config.data_dir())
     key = "root_relative_mean_mm" if variant == "imu" else "mean_mm"
     assert r["frames"] > 60 and np.isfinite(r[key]) and r[key] < 250.0
     if variant == "depth":
@@ -170,7 +170,7 @@ def test_eval_reports_a_corrupt_recording(tmp_path, small_db):
 def test_pose_messages_decode(small_db, clip_recording, tmp_path):
     db, _ = small_db
     poses = tmp_path / "p.rec"
-    track_recording(clip_recording, db, "hdb", poses)
+    track_recording(clip_recording, db, "hdb", config.data_dir(), poses)
     msgs = [m for _, _, m in read_messages(poses)]
     assert msgs and all(isinstance(m, schema.PoseMessage) and m.type == "pose" for m in msgs)
     assert {m.state for m in msgs} <= {"init", "tracking", "lost"}
@@ -181,20 +181,20 @@ def test_a_frame_with_no_visible_part_gives_a_pose_without_energy(small_db, clip
     to match the extrema with and raised EnergyError, which would end a tracker
     service; fusion's NaN energy for an empty X_act could not go into a message."""
     from common.skeleton import Skeleton
-    from common.tracker.pipeline import Tracker, TrackerSettings
+    from common.tracker.factory import tracker_factory
+    from common.tracker.pipeline import TrackerSettings
     from common.tracker.session import TrackingSession
 
     db, _ = small_db
-    actor = Skeleton.from_meta(RecordingReader(clip_recording).meta["actor"])
+    make = tracker_factory(Skeleton.from_meta(RecordingReader(clip_recording).meta["actor"]),
+                           db, "hdb", config.data_dir(), TrackerSettings(tau3=0.999))
     session, energies = None, []
     for _, _, m in read_messages(clip_recording):
         if isinstance(m, schema.ImuBundle) and session is not None:
             session.on_imu(m)
         elif isinstance(m, schema.DepthFrame):
             if session is None:
-                tracker = Tracker(actor, m.intrinsics(), db.for_actor(actor), "hdb",
-                                  TrackerSettings(tau3=0.999))
-                session = TrackingSession(tracker, "t")
+                session = TrackingSession(make(m.intrinsics()), "t")
             pose, _ = session.on_depth(m)
             energies.append(schema.decode_pose(schema.encode(pose)).energy)
             if len(energies) == 40:

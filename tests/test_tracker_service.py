@@ -1,6 +1,6 @@
 """The tracker service without the network: clock-offset estimation
 (common.tracker.clock) on simulated streams, and the per-message logic
-(services.tracker.LiveTracker) on a synthesised recording of the demo clip,
+(common.tracker.live.LiveTracker) on a synthesised recording of the demo clip,
 with a small pose database."""
 from __future__ import annotations
 
@@ -19,10 +19,11 @@ from common.tracker.clock import ClockOffset, ClockSettings, StreamClocks
 from common.tracker.database import PoseDatabase
 from common.tracker.metrics import joint_errors
 from services import cli
-from services.demo import DEFAULT_CLIP
-from services.synth import resolve_bvh, synthesize
-from services.tracker import (CalibrationRequests, LiveSettings, LiveTracker, load_actor,
-                              tracker_factory)
+from common.config import DEFAULT_CLIP, resolve_bvh
+from services.synth import synthesize
+from common.tracker.factory import tracker_factory
+from common.tracker.live import LiveSettings, LiveTracker
+from services.tracker import CalibrationRequests, load_actor
 
 # --- clock offsets -----------------------------------------------------------------------------
 

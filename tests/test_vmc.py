@@ -17,7 +17,7 @@ from clients import vmc
 from common import config, quat, schema
 from common.motion import load_motion
 from common.skeleton import DOF_AXIS, DOF_NAMES, INDEX, JOINTS, PARENTS, fk_reference
-from services.synth import resolve_bvh
+from common.config import resolve_bvh
 from stack import HANG_BOUND_S, TRACKER, wait_until
 
 S = np.diag([-1.0, 1.0, 1.0])

@@ -268,13 +268,13 @@ class PoseDatabase:
         return db
 
     # ---------------------------------------------------------- actor
-    def for_actor(self, skeleton: Skeleton, body: BodyModel | None = None) -> "ActorDatabase":
-        """The database on one actor: positions, features and kd-trees recomputed."""
+    def for_actor(self, skeleton: Skeleton, body: BodyModel) -> "ActorDatabase":
+        """The database on one actor: positions, features and kd-trees recomputed with
+        ``body`` (the tracker mesh of the caller's data folder)."""
         offsets = np.asarray(getattr(skeleton, "offsets", None), dtype=np.float64)
         if offsets.shape != (len(JOINTS), 3) or not np.isfinite(offsets).all():
             raise DatabaseError(f"actor skeleton needs finite offsets ({len(JOINTS)}, 3), "
                                 f"got {offsets.shape}")
-        body = body or BodyModel.load("tracker")
         params = self.params.copy()
         params[:, 1] *= hip_height(skeleton) / hip_height(self.reference)
         f = _features(body, skeleton, params)

@@ -8,6 +8,10 @@
   highest extrema as the head (:func:`labellings`); the nearest hit wins.
 - Inertial: the bone directions d̂_b of the measured IMU orientations.
 - Selection: the optical hit when ε(t) < τ1 and Δ(t) < τ2, else the inertial one.
+
+:class:`LookupStage` is the stage of one tracker: which lookups run (the
+variant's record), the actor's ε̄, and the frame's decision with its ε(t)
+and Δ(t) (:class:`LookupResult`).
 """
 from __future__ import annotations
 
@@ -20,6 +24,7 @@ from common import quat
 from common.tracker.database import ActorDatabase
 from common.tracker.features import (END_EFFECTORS, FEATURE_DIM, FeatureError, bone_directions,
                                      heading_quat, normalised_sensors, to_normalised)
+from common.tracker.variants import Variant
 
 TAU1 = 1.15  # m, Eq. 8
 TAU2 = 4.0   # rad, Eq. 8
@@ -187,6 +192,62 @@ class EpsBar:
     def value(self) -> np.ndarray | None:
         """ε̄ (5,), largest first, once ready; None before."""
         return self._sum / self._count if self.ready else None
+
+
+# ------------------------------------------------------------------ the stage
+
+@dataclass(frozen=True)
+class LookupResult:
+    """One frame's stage 4: both hits (None where that lookup did not run) and which
+    one X^DB takes; ``eps``/``delta`` are ε(t), Δ(t) where Eq. 8 chose."""
+    optical: Hit | None
+    inertial: Hit | None
+    kind: str                   # "optical" | "inertial" | "none" (nothing to look up)
+    eps: float | None = None
+    delta: float | None = None
+
+    @property
+    def chosen(self) -> Hit | None:
+        return self.optical if self.kind == "optical" else self.inertial
+
+
+class LookupStage:
+    """Stage 4 of one tracker: the variant's lookups and, when both hits exist, Eq. 8.
+
+    ``trees``: the optical index by heading (``RenderedIndex.tree``) when the
+    variant searches rendered extrema; else the database's tips are searched.
+    """
+
+    def __init__(self, adb: ActorDatabase, variant: Variant, tau1: float = TAU1,
+                 tau2: float = TAU2, trees=None):
+        if variant.optical_index == "rendered" and trees is None:
+            raise QueryError(f"variant {variant.name} needs a rendered optical index")
+        self.adb = adb
+        self.variant = variant
+        self.tau1, self.tau2 = float(tau1), float(tau2)
+        self._trees = trees
+        self.eps_bar = EpsBar()
+
+    def __call__(self, ext, centroid, heading: float, imu_quats=None) -> LookupResult:
+        """``ext``: the frame's geodesic extrema; ``imu_quats``: the IMU readings once
+        t0 aligned them (None before, or without IMUs)."""
+        v = self.variant
+        hit_i = inertial_lookup(self.adb, imu_quats) \
+            if imu_quats is not None and v.inertial_lookup else None
+        hit_o = None
+        if len(ext.points) >= _N and (hit_i is None or v.optical_lookup):
+            tree = self._trees(heading) if self._trees is not None else self.adb.optical_tree
+            hit_o = optical_lookup(self.adb, ext.points, centroid, heading, tree)
+        if hit_i is None:
+            return LookupResult(hit_o, None, "optical" if hit_o is not None else "none")
+        if hit_o is None:
+            return LookupResult(None, hit_i, "inertial")
+        self.eps_bar.offer(ext.eps, hits_agree(self.adb, hit_o, hit_i))
+        if not self.eps_bar.ready:
+            return LookupResult(hit_o, hit_i, "inertial")
+        eps = epsilon(ext.eps, self.eps_bar.value)
+        dlt = delta(self.adb, hit_o.index, imu_quats)
+        return LookupResult(hit_o, hit_i, select(eps, dlt, self.tau1, self.tau2), eps, dlt)
 
 
 # ------------------------------------------------------------------ back to the camera

@@ -1,31 +1,20 @@
-"""The hybrid tracker per depth frame (DESIGN §8), and its variants.
+"""The hybrid tracker per depth frame (DESIGN §8).
 
 Stages: 1 segmentation, 2 geodesic extrema, 3 global orientation from the
 root IMU, 4 optical / inertial database lookup and their selection, 5
 visibility model in X^DB, 6 two local optimisations (from X^DB and X^last),
-7 late fusion.  Variants switch parts off so the paper's comparison can be
-repeated with the same code:
-
-- ``hdb``: the full method (paper's hDB);
-- ``hdbi``: beyond the paper, ``hdb`` with an IMU orientation term in the
-  local optimisation's energy (as Pons-Moll et al. CVPR 2010 do): the squared
-  distances between each IMU's axes on the model and as the IMU measured
-  them: along its bone, and across it too where the model can take the
-  bone's twist (lower legs, head);
-- ``hdbr``: beyond the paper, ``hdb`` whose optical lookup searches an index
-  of what a camera sees of each database pose (its rendered geodesic
-  extrema, :mod:`common.tracker.rendered_index`) instead of the body tips;
-- ``odb``: optical lookup only (oDB); ``idb``: inertial lookup only (iDB);
-- ``depth``: Baak et al.-style depth-only tracker: no IMU anywhere, heading
-  from a plane fitted to the torso, optical lookup, a fixed set of model
-  correspondences and every parameter active;
-- ``imu``: inertial lookup and IMU orientations only, no depth after the
-  initial alignment (its root position is meaningless: score it root-relative).
+7 late fusion.  What a variant switches on or off is a record of
+:mod:`common.tracker.variants` (hdb, the paper's method; hdbi, hdbr beyond
+it; odb, idb, depth, imu for the paper's comparison); :meth:`Tracker.process`
+runs the stages in order and reads that record.
 
 Initialisation (t0): the camera↔IMU heading is unknown until the person faces
 the camera.  Until then every IMU variant tracks as ``depth`` does, with the
 state "init"; the first frame whose torso plane faces the camera fixes the
 alignment (common.tracker.orientation) from the pose tracked there.
+
+Every tracked frame returns a :class:`FrameTrace` of what each stage decided,
+so evaluations and the service read results instead of reaching into stages.
 """
 from __future__ import annotations
 
@@ -37,25 +26,25 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common import quat
-from common.body import BodyModel, FittedBody
+from common.body import FittedBody
 from common.camera import Intrinsics
-from common.skeleton import N_PARAMS, Skeleton
+from common.sensors import IMU_NAMES
+from common.skeleton import N_PARAMS
 from common.tracker import lookup
 from common.tracker.database import ActorDatabase
-from common.sensors import IMU_NAMES
-from common.tracker.energy import observe, orientation_targets
-from common.tracker.features import END_EFFECTORS, heading_of
-from common.tracker.fusion import fuse
-from common.tracker.geodesic import geodesic_extrema
+from common.tracker.energy import Observation, observe, orientation_targets
+from common.tracker.features import heading_of
+from common.tracker.fusion import FusionResult, fuse
+from common.tracker.geodesic import Extrema, geodesic_extrema
 from common.tracker.imu_sync import ImuSample
 from common.tracker.optimize import Solver, SolverParams
 from common.tracker.orientation import RootOrientation, torso_front
 from common.tracker.rendered_index import RenderedIndex
 from common.tracker.segmentation import Segmenter
-from common.tracker.visibility import VisibilityModel
+from common.tracker.variants import NAMES as VARIANTS
+from common.tracker.variants import Variant, variant as variant_named
+from common.tracker.visibility import Visibility, VisibilityModel
 
-VARIANTS = ("hdb", "hdbi", "hdbr", "odb", "idb", "depth", "imu")
-_HYBRID = ("hdb", "hdbi", "hdbr")  # both lookups, chosen by Eq. 8
 _ALL_PARAMS = np.arange(N_PARAMS, dtype=np.int32)
 
 
@@ -78,49 +67,80 @@ class TrackerSettings:
     solver: SolverParams = field(default_factory=SolverParams)
 
 
+@dataclass(frozen=True)
+class FrameTrace:
+    """What each stage decided in one frame; None where a stage did not run."""
+    n_points: int = 0                        # 1: the person's pixels
+    extrema: Extrema | None = None           # 2: geodesic extrema of the observed person
+    heading: float | None = None             # 3: root heading ψ (rad) the lookups used
+    aligned: bool = False                    # 3: the IMUs were aligned (t0 done) here
+    lookup: lookup.LookupResult | None = None  # 4: both hits, which one, ε(t), Δ(t)
+    x_db: np.ndarray | None = None           # 4-5: X^DB placed in the camera (42,)
+    x_s_db: np.ndarray | None = None         # 4-5: X_S^DB, the inertial hit placed alike
+    visibility: Visibility | None = None     # 5: with the correspondences actually used
+    observation: Observation | None = None   # 6: the observed points and extrema
+    fusion: FusionResult | None = None       # 6-7: both solves, their energies, the winner
+    timings_ms: dict = field(default_factory=dict)  # stage -> ms
+
+    @property
+    def which(self) -> str | None:
+        """The start late fusion took: "db" (X^DB), "last" (X^last), "inertial" (X_S^DB)."""
+        return None if self.fusion is None else self.fusion.which
+
+
 @dataclass
 class TrackResult:
     params: np.ndarray
     positions: np.ndarray   # (J, 3) camera space
     rotations: np.ndarray   # (J, 4) global, camera space
-    state: str
-    lookup: str
+    state: str              # "init" | "tracking" | "imu_only" | "lost"
+    lookup: str             # "optical" | "inertial" | "none"
     visibility: dict
     energy: float | None
-    timings: dict           # stage -> seconds
+    trace: FrameTrace
+
+    @property
+    def timings_ms(self) -> dict:
+        return self.trace.timings_ms
 
 
 class Tracker:
-    def __init__(self, actor: Skeleton, intr: Intrinsics, adb: ActorDatabase,
-                 variant: str = "hdb", settings: TrackerSettings = TrackerSettings(),
-                 body: BodyModel | None = None, optical_index: RenderedIndex | None = None):
-        if variant not in VARIANTS:
-            raise ValueError(f"unknown variant {variant!r}, expected one of {VARIANTS}")
+    """One person seen by one camera.  Build it with
+    :func:`common.tracker.factory.tracker_factory`, which loads the body model and the
+    actor's database once; ``lookup`` replaces the variant's stage 4 (e.g. an oracle)."""
+
+    def __init__(self, fitted: FittedBody, intr: Intrinsics, adb: ActorDatabase,
+                 variant: str | Variant = "hdb", settings: TrackerSettings = TrackerSettings(),
+                 optical_index: RenderedIndex | None = None,
+                 lookup_stage: lookup.LookupStage | None = None):
+        self.variant = variant if isinstance(variant, Variant) else variant_named(variant)
         unknown = (set(settings.orient_sensors) | set(settings.orient_whole)) - set(IMU_NAMES)
         if unknown:
             raise ValueError(f"unknown orientation sensors {sorted(unknown)}, expected {IMU_NAMES}")
-        self.variant = variant
         self.settings = settings
         self.adb = adb
-        fitted: FittedBody = (body or BodyModel.load("tracker")).fit(actor)
         self.vis_model = VisibilityModel(fitted, intr, tau3=settings.tau3)
         self.model = self.vis_model.pose
         self.solver = Solver(self.model, settings.solver)
         self.segmenter = Segmenter(intr)
         self.orientation = RootOrientation()
-        self.eps_bar = lookup.EpsBar()
+        self.lookup = lookup_stage or lookup.LookupStage(
+            adb, self.variant, settings.tau1, settings.tau2,
+            optical_index.tree if optical_index is not None else None)
         self.fixed_vertices = _spread_vertices(fitted, settings.fixed_correspondences)
         self.last: np.ndarray | None = None
-        # hdbr: the rendered optical index (``optical_index`` when the caller has it already).
-        self.rendered = (optical_index or RenderedIndex.cached(adb, fitted)) \
-            if variant == "hdbr" else None
         self._orient_weights = settings.orient_weight * np.array(
             [n in settings.orient_sensors for n in IMU_NAMES], dtype=np.float64)
         self._orient_whole = np.array([n in settings.orient_whole for n in IMU_NAMES])
 
     @property
     def uses_imu(self) -> bool:
-        return self.variant != "depth"
+        return self.variant.imu
+
+    @property
+    def aligned(self) -> bool:
+        """Whether t0 has aligned the IMUs with the camera."""
+        return self.orientation.calibrated
 
     def reset(self) -> None:
         """Re-initialise (t0 again): forget the alignment and the last pose."""
@@ -130,18 +150,21 @@ class Tracker:
     # ------------------------------------------------------------------ per frame
     def process(self, depth: np.ndarray, scale: float, imu: ImuSample | None) -> TrackResult:
         clock = _Clock()
-        imu_ok = (self.uses_imu and imu is not None and bool(imu.ok.all()))
+        var = self.variant
+        imu_ok = var.imu and imu is not None and bool(imu.ok.all())
         aligned = imu_ok and self.orientation.calibrated
-        if self.variant == "imu" and aligned:
+        if aligned and not var.depth_after_t0:
             return self._inertial_only(imu, clock)
+        # 1 segmentation
         seg = self.segmenter.segment(depth, scale)
         clock.lap("segment")
         if seg.n < self.settings.min_points:
-            return self._lost(clock)
+            return self._lost(FrameTrace(seg.n, timings_ms=clock.laps_ms()))
+        # 2 geodesic extrema
         ext = geodesic_extrema(seg.mask, seg.points, n_extrema=self.settings.n_extrema)
         obs = observe(seg.points, ext.points, n_extrema=self.settings.n_extrema)
         clock.lap("extrema")
-
+        # 3 global orientation: the root IMU after t0, the torso plane before
         if aligned:
             hips = self.orientation.hips_rotation(imu.quat[0])
             heading = float(heading_of(hips))
@@ -150,28 +173,29 @@ class Tracker:
             hips = None
             heading = math.atan2(front[0], front[2])
         clock.lap("orientation")
-
-        hit_o, hit_i, kind = self._lookups(ext, seg.centroid, heading, imu if aligned else None)
-        if kind == "none":  # too few extrema and no IMU: nothing to look up
-            return self._lost(clock)
-        chosen = hit_o if kind == "optical" else hit_i
-        x_db = lookup.pose_in_camera(self.adb, chosen.index, heading, seg.centroid)
-        x_s = lookup.pose_in_camera(self.adb, hit_i.index, heading, seg.centroid) \
-            if hit_i is not None else x_db
+        # 4 database lookups and Eq. 8
+        found = self.lookup(ext, seg.centroid, heading, imu.quat if aligned else None)
+        trace = FrameTrace(seg.n, ext, heading, aligned, found)
+        if found.kind == "none":  # too few extrema and no IMU: nothing to look up
+            return self._lost(dataclasses.replace(trace, timings_ms=clock.laps_ms()))
+        x_db = lookup.pose_in_camera(self.adb, found.chosen.index, heading, seg.centroid)
+        x_s = lookup.pose_in_camera(self.adb, found.inertial.index, heading, seg.centroid) \
+            if found.inertial is not None else x_db
         if hips is not None:
             x_db[3:6] = x_s[3:6] = _root_angles(hips)
         clock.lap("lookup")
-
+        # 5 visibility model in X^DB
         v = self.vis_model.evaluate(x_db)
         x_db[0:3] += _centroid_shift(seg.centroid, v.depth_centroid)
-        if self.variant == "depth" or not aligned:
+        if var.fixed_correspondences or not aligned:
             # Baak et al.: fixed correspondences, every parameter active.
             v = dataclasses.replace(v, model_vertices=self.fixed_vertices, active=_ALL_PARAMS)
         clock.lap("visibility")
-
+        # 6-7 two local optimisations and late fusion
         orient = orientation_targets(self.orientation.sensors_in_camera(imu.quat),
                                      self._orient_weights, self._orient_whole) \
-            if self.variant == "hdbi" and aligned else None
+            if var.orientation_term and aligned else None
+        fused = None
         if len(v.surface):
             fused = fuse(x_db, self.last, x_s, obs, v, self.solver, orient)
             final, energy = fused.params, fused.energy
@@ -181,36 +205,31 @@ class Tracker:
             # it for an empty X_act.
             final, energy = x_s.copy(), None
         clock.lap("optimize")
-        vis = v.part_visibility if self.variant != "depth" else {}
-        if self.uses_imu and imu_ok and not self.orientation.calibrated:
+        if var.imu and imu_ok and not self.orientation.calibrated:
             self._maybe_calibrate(front, final, imu)
         # "init" only until t0; after it, a frame without IMU readings is tracked on depth.
-        state = "init" if self.uses_imu and not self.orientation.calibrated else "tracking"
-        return self._finish(final, state, kind, vis, energy, clock)
+        state = "init" if var.imu and not self.orientation.calibrated else "tracking"
+        vis = {} if var.fixed_correspondences else v.part_visibility
+        trace = dataclasses.replace(trace, x_db=x_db, x_s_db=x_s, visibility=v,
+                                    observation=obs, fusion=fused)
+        return self._finish(final, state, found.kind, vis, energy, trace, clock)
 
-    # ------------------------------------------------------------------ helpers
-    def _lookups(self, ext, centroid, heading, imu: ImuSample | None):
-        """Stage 4: the optical and inertial hits and which one X^DB takes (Eq. 6-8)."""
-        v = self.variant
-        hit_o = hit_i = None
-        if imu is not None and v in (*_HYBRID, "idb", "imu"):
-            hit_i = lookup.inertial_lookup(self.adb, imu.quat)
-        enough = len(ext.points) >= len(END_EFFECTORS)
-        if enough and (hit_i is None or v in (*_HYBRID, "odb")):
-            tree = self.rendered.tree(heading) if self.rendered else self.adb.optical_tree
-            hit_o = lookup.optical_lookup(self.adb, ext.points, centroid, heading, tree)
-        if hit_i is None:
-            return hit_o, None, "optical" if hit_o is not None else "none"
-        if hit_o is None:
-            return None, hit_i, "inertial"
-        if v == "odb":
-            return hit_o, hit_i, "optical"
-        self.eps_bar.offer(ext.eps, lookup.hits_agree(self.adb, hit_o, hit_i))
-        if not self.eps_bar.ready:
-            return hit_o, hit_i, "inertial"
-        eps = lookup.epsilon(ext.eps, self.eps_bar.value)
-        delta = lookup.delta(self.adb, hit_o.index, imu.quat)
-        return hit_o, hit_i, lookup.select(eps, delta, self.settings.tau1, self.settings.tau2)
+    # ------------------------------------------------------------------ without a depth fit
+    def held(self) -> TrackResult:
+        """The last pose (the rest pose before any), as a "lost" frame reports it."""
+        return self._lost(FrameTrace())
+
+    def imu_only(self, imu: ImuSample | None) -> TrackResult | None:
+        """A pose from the IMUs alone, as the ``imu`` variant tracks after t0 (state
+        "imu_only"): None without IMUs in this variant, t0, a last pose, or a full set
+        of readings.  It does not become the last pose: the depth fit resumes from its own."""
+        if (imu is None or not self.variant.imu or not bool(imu.ok.all())
+                or not self.orientation.calibrated or self.last is None):
+            return None
+        params = self.inertial_params(imu)
+        pos, rot = self.model.joints(params)
+        return TrackResult(params, pos, quat.canonical(rot), "imu_only", "inertial", {}, None,
+                           FrameTrace(aligned=True))
 
     def inertial_params(self, imu: ImuSample) -> np.ndarray:
         """A pose from the IMUs alone (needs t0 and a last pose): the inertial lookup's
@@ -223,11 +242,13 @@ class Tracker:
         params[0:3] = self.last[0:3]
         return params
 
+    # ------------------------------------------------------------------ helpers
     def _inertial_only(self, imu: ImuSample, clock) -> TrackResult:
         """The imu variant after t0 (score it root-relative)."""
         params = self.inertial_params(imu)
         clock.lap("lookup")
-        return self._finish(params, "tracking", "inertial", {}, None, clock)
+        return self._finish(params, "tracking", "inertial", {}, None, FrameTrace(aligned=True),
+                            clock)
 
     def _maybe_calibrate(self, front: np.ndarray, params: np.ndarray, imu: ImuSample) -> None:
         """t0: the first frames whose torso faces the camera (``front``: this frame's
@@ -237,17 +258,18 @@ class Tracker:
         _, rot = self.model.joints(params)
         self.orientation.offer(rot[0], imu.quat[0], self.segmenter.up())
 
-    def _finish(self, params, state, kind, vis, energy, clock) -> TrackResult:
+    def _finish(self, params, state, kind, vis, energy, trace, clock) -> TrackResult:
         self.last = params
         pos, rot = self.model.joints(params)
         clock.lap("fusion")
         return TrackResult(params, pos, quat.canonical(rot), state, kind, vis,
-                           None if energy is None else float(energy), clock.laps)
+                           None if energy is None else float(energy),
+                           dataclasses.replace(trace, timings_ms=clock.laps_ms()))
 
-    def _lost(self, clock) -> TrackResult:
+    def _lost(self, trace: FrameTrace) -> TrackResult:
         params = self.last if self.last is not None else np.zeros(N_PARAMS)
         pos, rot = self.model.joints(params)
-        return TrackResult(params, pos, quat.canonical(rot), "lost", "none", {}, None, clock.laps)
+        return TrackResult(params, pos, quat.canonical(rot), "lost", "none", {}, None, trace)
 
 
 def _centroid_shift(centroid: np.ndarray, seen: np.ndarray) -> np.ndarray:
@@ -294,3 +316,6 @@ class _Clock:
         now = time.perf_counter()
         self.laps[name] = self.laps.get(name, 0.0) + now - self._t
         self._t = now
+
+    def laps_ms(self) -> dict[str, float]:
+        return {k: s * 1e3 for k, s in self.laps.items()}

@@ -1,0 +1,57 @@
+"""The one way to build trackers: actor, database, variant, data folder -> factory.
+
+``fusepose eval``, ``bench/diagnose.py`` and the tracker service all build
+their :class:`~common.tracker.pipeline.Tracker` here, so each loads the
+tracker body mesh from its own data folder, fits it to the actor and
+retargets the database to the actor once, however many cameras (intrinsics)
+it then builds trackers for.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from common.body import BodyError, BodyModel, FittedBody
+from common.camera import Intrinsics
+from common.config import DataError
+from common.skeleton import Skeleton
+from common.tracker.database import ActorDatabase, DatabaseError, PoseDatabase
+from common.tracker.lookup import LookupStage
+from common.tracker.pipeline import Tracker, TrackerSettings
+from common.tracker.rendered_index import RenderedIndex
+from common.tracker.variants import Variant, variant as variant_named
+
+
+class TrackerBuildError(RuntimeError):
+    """The actor, body model or database cannot make a tracker."""
+
+
+@dataclass(frozen=True, eq=False)
+class TrackerFactory:
+    """Trackers of one actor, database and variant, for any camera."""
+    actor: Skeleton
+    fitted: FittedBody
+    adb: ActorDatabase
+    variant: Variant
+    settings: TrackerSettings
+    optical_index: RenderedIndex | None
+
+    def __call__(self, intr: Intrinsics, lookup_stage: LookupStage | None = None) -> Tracker:
+        return Tracker(self.fitted, intr, self.adb, self.variant, self.settings,
+                       self.optical_index, lookup_stage)
+
+
+def tracker_factory(actor: Skeleton, db: PoseDatabase, variant: str | Variant, data: Path,
+                    settings: TrackerSettings = TrackerSettings()) -> TrackerFactory:
+    """The body mesh of ``data``, fitted to ``actor``; ``db`` retargeted to it; for the
+    ``hdbr`` kind of variant its rendered optical index (minutes the first time for an
+    actor, then cached: at start-up, never inside a frame)."""
+    var = variant if isinstance(variant, Variant) else variant_named(variant)
+    try:
+        body = BodyModel.load("tracker", data=data)
+        fitted = body.fit(actor)
+        adb = db.for_actor(actor, body)
+    except (BodyError, DatabaseError, DataError) as exc:
+        raise TrackerBuildError(str(exc)) from None
+    index = RenderedIndex.cached(adb, fitted) if var.optical_index == "rendered" else None
+    return TrackerFactory(actor, fitted, adb, var, settings, index)

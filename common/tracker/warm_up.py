@@ -1,0 +1,61 @@
+"""Every numba kernel a tracker runs, compiled before live work (docs/tracker_service.md).
+
+On a fresh machine numba's cache is empty, and the first frame through each
+kernel compiles it: tens of seconds on two busy cores, during which a live
+tracker drops every frame.  So the tracker service, before it announces
+itself (liveliness token and info mean "ready"), tracks a short synthetic
+sequence of the embedded default clip with a throwaway tracker of its own
+factory: every stage runs, before and after the t0 alignment, and so do the
+poses made without depth (IMU-only, held).  ``cache=True`` keeps what was
+compiled for the next start, which then takes about a second here.
+"""
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+from common import config
+from common.motion import load_motion
+from common.synthetic import RigSettings, SyntheticRig
+from common.tracker.factory import TrackerFactory
+from common.tracker.session import TrackingSession
+
+WARM_UP_SECONDS = 1.5     # of the default clip: the t0 alignment happens within it
+MIN_TRACKED = 5           # frames after t0 (the IMU variants' other code path)
+
+
+@dataclass(frozen=True)
+class WarmUpReport:
+    frames: int
+    states: dict
+    seconds: float
+
+    def to_info(self) -> dict:
+        return {"frames": self.frames, "states": self.states, "seconds": round(self.seconds, 2)}
+
+
+def warm_up(make: TrackerFactory, data: Path, seconds: float = WARM_UP_SECONDS) -> WarmUpReport:
+    """Track ``seconds`` of the default clip (rendered with the tracker's own mesh, in
+    a Kinect's intrinsics) through a throwaway tracker of ``make``; more frames, up to
+    twice as many, while fewer than MIN_TRACKED were tracked after t0."""
+    began = time.perf_counter()
+    motion = load_motion(config.resolve_bvh(config.DEFAULT_CLIP, data))
+    start = float(motion.times[0])
+    rig = SyntheticRig(motion, make.fitted.model, seed=0, bvh_start=start,
+                       bvh_end=start + 2 * seconds, t0=0.0, settings=RigSettings(encoding="u16"))
+    session = TrackingSession(make(rig.intr), "warm-up", clock=lambda: 0.0)
+    states: Counter = Counter()
+    frames = int(seconds * rig.settings.fps)
+    for k in range(2 * frames):
+        if k >= frames and states["tracking"] >= MIN_TRACKED:
+            break
+        depth, _ = rig.frame(k)
+        for bundle in rig.imu_until(depth.t):
+            session.on_imu(bundle)
+        _, result = session.on_depth(depth)
+        states[result.state] += 1
+    session.imu_only(depth.t, depth.t)
+    session.held(depth.t)
+    return WarmUpReport(sum(states.values()), dict(states), time.perf_counter() - began)
