@@ -227,28 +227,43 @@ def estimate_offsets(parents: np.ndarray, positions: np.ndarray,
 
 
 def rest_offsets(track: PoseTrack, meta: dict, choice: str = "auto") -> tuple[np.ndarray, str]:
-    """Rest offsets (J, 3) and which were used: the recording's actor skeleton
-    (``meta["actor"]``, DESIGN §6) or offsets estimated from the poses.
+    """Rest offsets (J, 3) and which were used: the skeleton the poses were made on
+    (:func:`actor_of`) or offsets estimated from the poses.
     ``choice``: "auto" (actor when it fits the track, else estimate), "actor", "estimate"."""
     if choice not in SKELETONS:
         raise ExportError(f"skeleton must be one of {', '.join(SKELETONS)}, got {choice!r}")
     if choice != "estimate":
-        offsets, why_not = _actor_offsets(track, meta)
+        actor, whose = actor_of(track, meta)
+        offsets, why_not = _actor_offsets(track, actor)
         if offsets is not None:
-            return offsets, "the recording's actor"
+            return offsets, whose
         if choice == "actor":
             raise ExportError(f"cannot use the actor skeleton: {why_not}")
     return (estimate_offsets(track.parents, track.positions, track.rotations),
             f"estimated from {len(track)} poses")
 
 
-def _actor_offsets(track: PoseTrack, meta: dict) -> tuple[np.ndarray | None, str]:
-    if "actor" not in meta:
+def actor_of(track: PoseTrack, meta: dict) -> tuple[object, str]:
+    """The skeleton (as in a meta) the track's poses were made on, and whose it is:
+    a tracker's poses on the skeleton it announced (``meta["trackers"]``, written by
+    the recorder and ``fusepose eval --poses-out``), which can differ from the
+    gateways' actor; truth, and poses of a tracker the meta does not name, on the
+    recording's actor (DESIGN §6)."""
+    trackers = meta.get("trackers")
+    if track.kind == "pose" and isinstance(trackers, dict):
+        entry = trackers.get(track.source)
+        if isinstance(entry, dict) and "actor" in entry:
+            return entry["actor"], f"the skeleton tracker {track.source} tracked with"
+    return meta.get("actor"), "the recording's actor"
+
+
+def _actor_offsets(track: PoseTrack, actor_meta) -> tuple[np.ndarray | None, str]:
+    if actor_meta is None:
         return None, "the recording's meta has no actor"
     if track.joints != JOINTS:
         return None, "the poses do not have the tracker's 23 joints"
     try:
-        actor = Skeleton.from_meta(meta["actor"])
+        actor = Skeleton.from_meta(actor_meta)
     except (KeyError, TypeError, ValueError) as exc:
         return None, f"the meta's actor is unusable ({exc})"
     if not np.array_equal(actor.parents, track.parents):

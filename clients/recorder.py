@@ -175,7 +175,8 @@ def ask_services(session: zenoh.Session, keys: Keys) -> dict[str, dict]:
 def source_meta(infos: dict[str, dict]) -> dict:
     """``services`` (kind, host, config of each; the actor kept once, at top level),
     ``actor``/``actor_from`` (a depth gateway's first, else a tracker's: the skeleton
-    it tracks with) and ``fps`` of the gateways."""
+    it tracks with), ``trackers`` (each tracker's own skeleton and variant: its poses
+    are exported on it) and ``fps`` of the gateways."""
     services, actors, fps = {}, [], None
     tracked = {}
     for name in sorted(infos):
@@ -199,6 +200,10 @@ def source_meta(infos: dict[str, dict]) -> dict:
     elif tracked:
         name = min(tracked)
         meta.update(actor=tracked[name], actor_from=f"tracker {name}")
+    if tracked:
+        meta["trackers"] = {name: {"actor": skeleton,
+                                   "variant": services[name]["config"].get("variant")}
+                            for name, skeleton in tracked.items()}
     if isinstance(fps, (int, float)) and not isinstance(fps, bool):
         meta["fps"] = float(fps)
     return meta

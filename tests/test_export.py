@@ -339,3 +339,42 @@ def test_end_to_end_with_the_actor_skeleton(replay_stack, tmp_path, capsys):
         print(f"\ntracked poses -> BVH (actor skeleton) -> bvhio: max position error "
               f"{err * 1000:.4f} mm over {frames} frames\n{stdout}")
     assert err < REQUIRED_M
+
+
+OTHER_ACTOR_CLIP = "cmu_daz/13/13_09.bvh.gz"   # another subject than the stack's gateways
+
+
+def test_a_tracker_on_another_actor_exports_on_its_own_skeleton(replay_stack, tmp_path, capsys):
+    """``fusepose record`` + ``fusepose export`` of a tracker whose actor differs from
+    the one the gateways announce: the BVH is built on the tracker's skeleton (its
+    info), so FK of the file gives back the tracked joints; on the gateways' actor
+    the joints would be centimetres off."""
+    other, rec = "trk-other", tmp_path / "other.rec"
+    replay_stack.procs.start(other, "tracker", "--id", other, "--db", str(replay_stack.db),
+                             "--actor-clip", OTHER_ACTOR_CLIP)
+    try:
+        with replay_stack.client(tracker=other) as client:
+            assert client.latest(timeout=HANG_BOUND_S) is not None, \
+                replay_stack.procs.logs_text()
+        subprocess.run([sys.executable, "-m", "services.cli", "record", "-o", str(rec),
+                        "--keys", f"pose/{other}", "--seconds", "2", *replay_stack.net],
+                       cwd=ROOT, check=True, capture_output=True, timeout=HANG_BOUND_S)
+    finally:
+        replay_stack.procs.stop(other)
+    meta = RecordingReader(rec).meta
+    tracked = Skeleton.from_meta(meta["trackers"][other]["actor"])
+    gateways = Skeleton.from_meta(meta["actor"])
+    assert meta["actor_from"] == "gateway replay-depth"
+    assert np.abs(np.asarray(tracked.offsets) - np.asarray(gateways.offsets)).max() > 0.02
+    track, _, _ = read_poses(rec, "pose", other)
+    assert fk_error(track, np.asarray(gateways.offsets)).max() > 0.02   # the old export's error
+    bvh = tmp_path / "other.bvh"
+    assert cli.main(["export", str(rec), "--bvh", str(bvh), "--tracker", other]) == 0
+    assert f"rest skeleton: the skeleton tracker {other} tracked with" in capsys.readouterr().out
+    frame_time, pos = bvhio_read(bvh)
+    frames = export.frame_numbers(track.t, frame_time)
+    err = max_error(pos[frames] / UNITS["cm"], track.positions)
+    with capsys.disabled():
+        print(f"\n{len(track)} poses of a tracker on another actor -> BVH -> bvhio: "
+              f"max position error {err * 1000:.4f} mm")
+    assert err < EXACT_M
