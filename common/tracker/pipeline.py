@@ -41,7 +41,6 @@ from common.tracker.optimize import Solver, SolverParams
 from common.tracker.orientation import RootOrientation, torso_front
 from common.tracker.rendered_index import RenderedIndex
 from common.tracker.segmentation import Segmenter
-from common.tracker.variants import NAMES as VARIANTS
 from common.tracker.variants import Variant, variant as variant_named
 from common.tracker.visibility import Visibility, VisibilityModel
 
@@ -136,11 +135,6 @@ class Tracker:
     @property
     def uses_imu(self) -> bool:
         return self.variant.imu
-
-    @property
-    def aligned(self) -> bool:
-        """Whether t0 has aligned the IMUs with the camera."""
-        return self.orientation.calibrated
 
     def reset(self) -> None:
         """Re-initialise (t0 again): forget the alignment and the last pose."""
