@@ -8,6 +8,11 @@ incrementally; the next extremum is the farthest vertex again.
 ``eps[i]`` = the first pass's distance of extremum i (i < 5) from the centroid
 vertex, the paper's ε_i (Eq. 6).
 
+The cost grows with the vertices, so a person near the camera is put on a
+coarser grid: above ``PIXEL_BUDGET`` points the grid step grows until the
+graph is no larger than a person of that many pixels would give (below it,
+the graph is the full one, unchanged).
+
 Works on real frames (:class:`~common.tracker.segmentation.Segmentation`) and
 on rendered depth images in metres (:func:`extrema_from_depth`).
 """
@@ -23,6 +28,8 @@ from common.kernels import geodesic as kernel
 from common.tracker.segmentation import segment_rendered
 
 N_EPS = 5
+# Person pixels above which the graph is built on a coarser grid (docs/tracker_stages.md §2).
+PIXEL_BUDGET = 10_000
 
 
 class GeodesicError(ValueError):
@@ -38,6 +45,8 @@ class Extrema:
     dist_first_pass: np.ndarray  # (N,) float64 per input point; inf = not reached (other component,
                                  #   or not on the graph's grid when step > 1)
     source: int                  # row of the centroid vertex; -1 when there are no points
+    step: int = 1                # grid step the graph was built on (above the pixel budget:
+                                 #   larger than the one asked for)
 
     @property
     def m(self) -> int:
@@ -46,23 +55,27 @@ class Extrema:
 
 def geodesic_extrema(mask: np.ndarray, points: np.ndarray, n_extrema: int = 50,
                      max_edge: float = 0.06, step: int = 1,
-                     centroid: np.ndarray | None = None) -> Extrema:
+                     centroid: np.ndarray | None = None,
+                     max_pixels: int | None = PIXEL_BUDGET) -> Extrema:
     """First ``n_extrema`` geodesic extrema of the points of ``mask``.
 
     ``points`` (N, 3) belong to ``mask``'s True pixels in row-major order (as
     :class:`Segmentation` gives them).  ``step`` = 2 builds the graph on every
     second row and column only (about 4× fewer vertices; exact on that graph).
-    ``centroid`` defaults to the mean of all points.
+    ``max_pixels`` bounds the cost: with more points than that, the step is
+    raised to the smallest one whose grid has at most ``max_pixels / step²``
+    vertices, as for a person of ``max_pixels`` pixels farther away; None
+    keeps ``step`` whatever the size.  ``centroid`` defaults to the mean of
+    all points.
     """
-    mask, points, pixels = _check_input(mask, points, n_extrema, max_edge, step)
-    if step > 1:
-        v, u = np.divmod(pixels, mask.shape[1])
-        rows = np.flatnonzero((v % step == 0) & (u % step == 0))
+    mask, points, pixels = _check_input(mask, points, n_extrema, max_edge, step, max_pixels)
+    if step > 1 or (max_pixels is not None and len(pixels) > max_pixels):
+        rows, step = _grid(mask, len(pixels), step, max_pixels)
         vert_pts, vert_pix = np.ascontiguousarray(points[rows]), pixels[rows]
     else:
         rows, vert_pts, vert_pix = None, points, pixels
     if len(vert_pix) == 0:
-        return _empty(len(points))
+        return _empty(len(points), step)
     centre = kernel.mean_point(points) if centroid is None else _check_centroid(centroid)
     source = kernel.nearest_point(vert_pts, centre)
     vid = np.full(mask.shape, -1, np.int32)
@@ -80,7 +93,7 @@ def geodesic_extrema(mask: np.ndarray, points: np.ndarray, n_extrema: int = 50,
     if rows is not None:
         found, source = rows[found].astype(np.int32), rows[source]
         dist_first = _spread(dist_first, rows, len(points))
-    return Extrema(found, points[found], pixels[found], eps, dist_first, int(source))
+    return Extrema(found, points[found], pixels[found], eps, dist_first, int(source), step)
 
 
 def extrema_from_depth(depth_m: np.ndarray, intr: Intrinsics, mask: np.ndarray | None = None,
@@ -90,9 +103,23 @@ def extrema_from_depth(depth_m: np.ndarray, intr: Intrinsics, mask: np.ndarray |
     return geodesic_extrema(seg.mask, seg.points, **options)
 
 
-def _empty(n_points: int) -> Extrema:
+def _empty(n_points: int, step: int) -> Extrema:
     return Extrema(np.zeros(0, np.int32), np.zeros((0, 3)), np.zeros(0, np.int32),
-                   np.full(N_EPS, np.nan), np.full(n_points, np.inf), -1)
+                   np.full(N_EPS, np.nan), np.full(n_points, np.inf), -1, step)
+
+
+def _grid(mask, n_points, step, max_pixels):
+    """Rows of the points on the graph's grid and its step: ``step``, or above the pixel
+    budget the smallest larger one within it (a step >= the image's longer side
+    leaves one pixel at most, so the search ends)."""
+    rows = np.empty(n_points, np.int32)
+    n = kernel.grid_rows(mask, step, rows)
+    if max_pixels is not None and n_points > max_pixels:
+        target = max_pixels / step ** 2
+        while n > target and step < max(mask.shape):
+            step += 1
+            n = kernel.grid_rows(mask, step, rows)
+    return rows[:n], step
 
 
 def _spread(values, rows, n):
@@ -101,7 +128,7 @@ def _spread(values, rows, n):
     return out
 
 
-def _check_input(mask, points, n_extrema, max_edge, step):
+def _check_input(mask, points, n_extrema, max_edge, step, max_pixels):
     mask = np.asarray(mask)
     if mask.ndim != 2 or mask.dtype != bool:
         raise GeodesicError(f"mask must be a 2-D bool array, got {mask.dtype} {mask.shape}")
@@ -119,6 +146,8 @@ def _check_input(mask, points, n_extrema, max_edge, step):
         raise GeodesicError(f"step must be a positive integer, got {step!r}")
     if not (isinstance(max_edge, (int, float)) and math.isfinite(max_edge) and max_edge > 0):
         raise GeodesicError(f"max_edge must be a positive distance in metres, got {max_edge!r}")
+    if not (max_pixels is None or (isinstance(max_pixels, (int, np.integer)) and max_pixels >= 1)):
+        raise GeodesicError(f"max_pixels must be a positive integer or None, got {max_pixels!r}")
     return mask, np.ascontiguousarray(points, dtype=np.float64), pixels
 
 
