@@ -157,31 +157,30 @@ def test_seq_gaps_and_garbage_in_info_and_in_fusepose_info(replay_stack, router_
     out = tmp_path / "gaps.rec"
     procs.start("rec-gaps", "record", "-o", str(out), "--keys", "rectest/junk", f"/{gaps_key}",
                 "--name", "rec-gaps")
+    # Every put below must reach the recorder: BLOCK, as zenoh's default congestion
+    # control drops samples when a queue is full (the 100 kB one, on a busy machine) ...
+    gaps_pub, junk_pub = (router_session.declare_publisher(
+        k, congestion_control=zenoh.CongestionControl.BLOCK) for k in (gaps_key, junk_key))
+    # ... and the recorder's subscriptions on both keys must have reached this session
+    # through the router (nothing else subscribes to rectest/*).
+    assert wait_until(lambda: gaps_pub.matching_status.matching
+                      and junk_pub.matching_status.matching), procs.logs_text()
+    script = [*range(10), *range(15, 20), 17, 12]
+    published = [imu_payload(s) for s in script]
+    junk = [b"", b"\xc1 not msgpack", msgpack.packb([1, 2, 3]),
+            msgpack.packb({"v": 1, "type": "depth"}), random.Random(0).randbytes(100_000)]
+    for payload in published:
+        gaps_pub.put(payload)
+    for payload in junk:
+        junk_pub.put(payload)
+    junk_pub.put(imu_payload(0))                          # and a valid one after the junk
     with replay_stack.client() as client:
-        assert wait_until(lambda: stats_of(client, "rec-gaps")), procs.logs_text()
-        # Until the subscription reached the router: seqs 0, 1, ... (the first seen counts).
-        seq = 0
-        while not stats_of(client, "rec-gaps").get("keys", {}).get(gaps_key):
-            router_session.put(gaps_key, imu_payload(seq))
-            seq += 1
-            assert seq < HANG_BOUND_S / 0.05, procs.logs_text()
-            time.sleep(0.05)
-        base = seq
-        script = [*range(base, base + 10), *range(base + 15, base + 20), base + 17, base + 12]
-        published = [imu_payload(s) for s in script]
-        junk = [b"", b"\xc1 not msgpack", msgpack.packb([1, 2, 3]),
-                msgpack.packb({"v": 1, "type": "depth"}), random.Random(0).randbytes(100_000)]
-        for payload in published:
-            router_session.put(gaps_key, payload)
-        for payload in junk:
-            router_session.put(junk_key, payload)
-        router_session.put(junk_key, imu_payload(0))       # and a valid one after the junk
         stats = wait_until(lambda: (s := stats_of(client, "rec-gaps")).get("keys", {})
                            .get(junk_key, {}).get("records", 0) == len(junk) + 1 and s)
     assert stats, procs.logs_text()
     gaps = stats["keys"][gaps_key]
     assert (gaps["lost"], gaps["duplicates"], gaps["out_of_order"]) == (4, 1, 1)
-    assert gaps["last_seq"] == base + 19
+    assert gaps["records"] == len(published) and gaps["last_seq"] == 19
     assert stats["keys"][junk_key]["rejected"] == len(junk)
     assert set(stats["keys"][junk_key]["reasons"]) == {"not-msgpack", "not-a-map",
                                                        "missing-field"}
@@ -189,7 +188,7 @@ def test_seq_gaps_and_garbage_in_info_and_in_fusepose_info(replay_stack, router_
 
     records = list(RecordingReader(out))
     assert [p for k, _, p in records if k == junk_key] == [*junk, imu_payload(0)]
-    assert [p for k, _, p in records if k == gaps_key][-len(published):] == published
+    assert [p for k, _, p in records if k == gaps_key] == published
     shown = subprocess.run([sys.executable, "-m", "services.cli", "info", str(out)], cwd=ROOT,
                            capture_output=True, text=True, timeout=HANG_BOUND_S)
     assert shown.returncode == 0, shown.stderr
