@@ -17,12 +17,24 @@ from common.tracker.database import PoseDatabase
 from common.tracker.imu_sync import ImuBuffer
 from common.tracker.metrics import joint_errors
 from common.tracker.orientation import RootOrientation
-from common.tracker.pipeline import VARIANTS
+from common.tracker.variants import NAMES as VARIANTS
 from services.eval import track_recording
 from services.synth import synthesize
 
 DB_CLIPS = ["07_01", "07_02", "13_01", "13_07", "13_10", "14_04", "14_05", "06_01", "05_12", "10_01"]
 CLIP = "cmu_daz/13/13_09.bvh.gz"  # held out: drinking, frontal
+# Per variant: the bound on its mean joint error (mm; root-relative for imu, which has no
+# root position) on CLIP with DB_CLIPS, about 1.5 times what it measured there.  hdbi
+# measures worse than hdb here (46.5 against 23.3 mm), so nothing asks it to be better.
+VARIANT_BOUND_MM = {
+    "hdb": 35.0,     # measured 23.3
+    "odb": 40.0,     # measured 26.9
+    "idb": 35.0,     # measured 23.3
+    "depth": 65.0,   # measured 43.4
+    "imu": 135.0,    # measured 91.5 (root-relative)
+    "hdbi": 70.0,    # measured 46.5
+    "hdbr": 35.0,    # measured 23.6
+}
 
 
 def _random_quats(n, seed):
@@ -120,23 +132,26 @@ def clip_recording(tmp_path_factory):
     return out
 
 
-def test_real_clip_tracks_under_a_loose_bound(small_db, clip_recording):
+def test_real_clip_tracks_with_every_stage(small_db, clip_recording):
     db, _ = small_db
     r = track_recording(clip_recording, db, "hdb", config.data_dir())
     assert r["frames"] > 60
-    # A small database and a short clip: a loose bound that a broken stage fails.
-    assert r["mean_mm"] < 120.0
     assert r["states"].get("tracking", 0) > r["frames_total"] // 2
     assert sum(r["lookup_share"].values()) == pytest.approx(1.0)
     assert set(r["stage_ms"]) >= {"segment", "extrema", "lookup", "visibility", "optimize"}
 
 
-@pytest.mark.parametrize("variant", [v for v in VARIANTS if v != "hdb"])
-def test_every_variant_tracks(small_db, clip_recording, variant):
+def test_every_variant_has_a_bound():
+    assert set(VARIANT_BOUND_MM) == set(VARIANTS)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_every_variant_tracks_within_its_bound(small_db, clip_recording, variant):
     db, _ = small_db
     r = track_recording(clip_recording, db, variant, config.data_dir())
     key = "root_relative_mean_mm" if variant == "imu" else "mean_mm"
-    assert r["frames"] > 60 and np.isfinite(r[key]) and r[key] < 250.0
+    print(f"\n[tracker] {variant} on {CLIP}: {r[key]:.1f} mm")
+    assert r["frames"] > 60 and r[key] < VARIANT_BOUND_MM[variant]
     if variant == "depth":
         assert r["lookup_share"] == {"optical": 1.0}
 
