@@ -24,6 +24,7 @@ from services.synth import synthesize
 from common.tracker.factory import tracker_factory
 from common.tracker.live import LiveSettings, LiveTracker
 from services.tracker import CalibrationRequests, load_actor
+from stack import STACK_DB_CLIPS
 
 # --- clock offsets -----------------------------------------------------------------------------
 
@@ -133,8 +134,9 @@ def test_bad_clock_settings_and_samples_are_refused():
 
 
 # --- the live tracker on a recording -------------------------------------------------------------
+# The database is the stack's (tests/stack.py), which holds the tracked clip out; the
+# error bounds below are about 1.5 times what was measured with it.
 
-SMALL_DB_CLIPS = ["05_02", "05_03", "01_01"]
 IMU_SHIFT_S = 0.9   # an IMU host whose clock runs this far ahead (beyond the IMU buffer)
 
 
@@ -158,7 +160,7 @@ def messages(recording):
 
 @pytest.fixture(scope="module")
 def small_db(tmp_path_factory, data):
-    db = PoseDatabase.build(data, clips=SMALL_DB_CLIPS, progress=False)
+    db = PoseDatabase.build(data, clips=STACK_DB_CLIPS, progress=False)
     return db, db.save(tmp_path_factory.mktemp("db") / "small.npz")
 
 
@@ -207,7 +209,7 @@ def test_tracks_the_recording_and_publishes_one_pose_per_frame(tracked, messages
     assert states["tracking"] >= 0.7 * len(poses), states
     assert poses[0].state == "init"
     assert Counter(p.lookup for p in poses)["inertial"] > 0
-    assert np.median(errors_mm(poses, truth)) < 80.0
+    assert np.median(errors_mm(poses, truth)) < 55.0     # measured 36.1 mm
     for p in poses:   # a pose survives the wire
         assert schema.decode_pose(schema.encode(p)).seq == p.seq
 
@@ -269,7 +271,7 @@ def test_without_depth_imu_only_poses_then_lost(make_tracker, messages):
         t = times[np.argmin(np.abs(times - p.t))]
         _, r = joint_errors(p.position[None], truth[t].position[None])
         rel.append(r.mean() * 1e3)
-    assert np.median(rel) < 150.0, rel
+    assert np.median(rel) < 65.0, rel                    # measured 43.2 mm
     assert [p.seq for _, p in idle] == list(range(len(poses), len(poses) + len(idle)))
     # IMUs silent too: "lost", at the heartbeat rate.
     end = messages[-1][1]
@@ -295,7 +297,7 @@ def test_depth_only_when_imu_readings_are_missing(make_tracker, messages):
     poses, truth = feed(live, messages[: len(messages) // 2], imu=False)
     assert {p.lookup for p in poses} == {"optical"}
     assert "lost" not in {p.state for p in poses}
-    assert np.median(errors_mm(poses, truth)) < 150.0
+    assert np.median(errors_mm(poses, truth)) < 52.0     # measured 34.4 mm
 
 
 def test_a_camera_with_other_intrinsics_gets_its_own_tracker(make_tracker, messages):
