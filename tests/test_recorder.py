@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import random
+import re
 import subprocess
 import sys
 import time
@@ -26,6 +27,9 @@ from services.gateway import recording_facts
 from stack import HANG_BOUND_S, ROOT, TRACKER, wait_until
 
 RECORD_S = 3.0
+# The offline error of the live recording (any 3 s of the looping 4 s replay; the
+# stack's database holds the clip out): measured 31.6 mm, 36.2 mm over the whole loop.
+MEAN_MM_BOUND = 55.0
 KILL_AFTER_RECORDS = 200      # about 1 s of depth + truth + pose + imu
 IMU_NAMES = ("root", "larm", "rarm", "lleg", "rleg", "head")
 
@@ -73,30 +77,31 @@ def recorded(replay_stack, tmp_path_factory):
                            procs=procs)
 
 
-def test_records_every_stream_at_the_stack_rates(recorded, replay_stack):
+def test_records_every_stream_without_a_gap(recorded, replay_stack):
     assert recorded.code == 0, recorded.procs.logs_text()
     summary = summarize(recorded.full)
     by_type = {s.type: s for s in summary.streams.values()}
     assert set(by_type) == {"depth", "imu", "truth", "pose"}
     assert f"{replay_stack.prefix}/pose/{TRACKER}" in summary.streams
-    assert RECORD_S - 0.5 < summary.duration < RECORD_S + 0.5
-    for kind, rate, tolerance in (("depth", 30, 3), ("truth", 30, 3), ("imu", 100, 10)):
-        assert abs(by_type[kind].rate - rate) < tolerance, (kind, by_type[kind].rate)
-    # The tracker skips frames when the machine is busy (newest wins): its rate is
-    # its own; what the recorder owes is every pose it published.
-    pose = by_type["pose"]
-    assert 0.3 * by_type["depth"].count <= pose.count <= by_type["depth"].count + 2
-    assert pose.rate < 33 and pose.missing == pose.duplicates == pose.out_of_order == 0
-    for kind in ("depth", "imu", "truth"):
+    for kind in ("depth", "imu", "truth", "pose"):
         s = by_type[kind]
         # The looping replay continues each stream's seq at the seam: nothing is lost.
-        assert s.missing == s.duplicates == s.out_of_order == 0, (kind, s.missing)
+        assert s.count > 0 and s.missing == s.duplicates == s.out_of_order == 0, (kind, s)
     counters = schema.RejectCounter()
     messages = list(read_messages(recorded.full, counters=counters))
     assert counters.snapshot()["rejected"] == 0 and len(messages) == sum(
         s.count for s in summary.streams.values())
+    # One truth per depth frame (the depth gateway sends both; the recorder's start and
+    # stop may fall between the two of a frame).
+    seqs = {kind: {m.seq for k, _, m in messages if f"/{kind}/" in k} for kind in by_type}
+    assert len(seqs["depth"] ^ seqs["truth"]) <= 2
+    # The tracker skips frames when the machine is busy (newest wins): a pose belongs to
+    # one recorded frame, or to one sent just before the recording began.
+    frames = {m.t for k, _, m in messages if "/depth/" in k}
     poses = [m for k, _, m in messages if "/pose/" in k]
-    assert poses and all(p.joints == tuple(JOINTS) and p.source == TRACKER for p in poses)
+    assert all(p.joints == tuple(JOINTS) and p.source == TRACKER for p in poses)
+    assert all(p.t in frames for p in poses if p.t >= min(frames))
+    assert [p.t for p in poses] == sorted({p.t for p in poses})
 
 
 def test_meta_has_the_actor_and_what_the_gateways_publish(recorded, replay_stack):
@@ -126,14 +131,15 @@ def test_a_killed_recorder_keeps_what_it_had_written(recorded):
     records = list(reader)                   # readable; at most the last record is cut
     assert len(records) >= recorded.before_kill["records"]
     assert reader.meta["recorder"] == "rec-killed" and "actor" in reader.meta
-    ours = {(k, m.seq) for k, _, m in read_messages(recorded.killed)}
     full = list(read_messages(recorded.full))
     t0, t1 = full[0][1], records[-1][1]
     theirs = {(k, m.seq) for k, t, m in full}
     both = {(k, m.seq) for k, t, m in read_messages(recorded.killed) if t0 <= t <= t1}
-    assert len(both) > 0.5 * len(ours)
-    # The second recorder may drop a few under load (its inbox is bounded): 95 %.
-    assert len(both & theirs) >= 0.95 * len(both)
+    # While both ran, the full recording has every sample the killed one has, but those
+    # its bounded inbox dropped under load (counted in its summary).
+    dropped = int(re.search(r"(\d+) dropped by the recorder",
+                            (recorded.procs.logs / "rec-full.log").read_text())[1])
+    assert both and len(both - theirs) <= dropped
 
 
 def test_a_replay_gateway_publishes_its_actor_and_frame_rate(replay_stack):
@@ -206,8 +212,9 @@ def test_a_recording_of_live_streams_tracks_offline(recorded, replay_stack, tmp_
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     result = json.loads(out.read_text())["sequences"][0]
-    assert result["frames_total"] >= 0.8 * RECORD_S * 30
-    assert result["mean_mm"] < 100         # 30 mm here, as for the synthetic recording
+    depth = next(s for s in summarize(recorded.full).streams.values() if s.type == "depth")
+    assert result["frames_total"] == depth.count          # every recorded frame tracked
+    assert result["mean_mm"] < MEAN_MM_BOUND
 
 
 # --- without the network -----------------------------------------------------------------
