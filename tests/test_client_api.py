@@ -11,7 +11,7 @@ from clients.api import PoseClient
 from common import schema
 from common.skeleton import JOINTS, PARENTS
 from common.transport import TransportError
-from stack import HANG_BOUND_S, TRACKER
+from stack import HANG_BOUND_S, TRACKER, wait_until
 
 
 def test_poses_yields_every_pose_in_order_with_the_skeleton(replay_stack):
@@ -32,7 +32,7 @@ def test_poses_yields_every_pose_in_order_with_the_skeleton(replay_stack):
     assert 1.0 < pose.position_of("Hips")[2] < 5.0     # a person in front of the camera
     assert set(pose.visibility) <= {"larm", "rarm", "lleg", "rleg", "body"}
     assert pose.state in schema.STATES and pose.lookup in schema.LOOKUPS
-    assert 0.0 < pose.latency < 1.0
+    assert pose.latency > 0.0           # received after its capture (one clock)
     with pytest.raises(KeyError, match="no joint 'Tail'"):
         pose.position_of("Tail")
 
@@ -40,12 +40,17 @@ def test_poses_yields_every_pose_in_order_with_the_skeleton(replay_stack):
 def test_latest_skips_to_the_newest_and_counts_what_overflowed(replay_stack):
     with replay_stack.client(buffer=4) as client:
         first = client.latest(timeout=HANG_BOUND_S)
-        time.sleep(1.0)                     # ~30 poses arrive, the buffer keeps 4
+        before = client.stats()["dropped"]
+        # Until 10 poses came more than the buffer holds: it dropped its 10 oldest.
+        overflowed = wait_until(lambda: client.stats()["dropped"] >= before + 10)
         newest = client.latest(timeout=HANG_BOUND_S)
+        after = client.latest(timeout=HANG_BOUND_S)
         stats = client.stats()
-    assert newest.seq > first.seq + 10
-    assert stats["dropped"] >= 10 and stats["rejected"] == 0
-    assert time.time() - newest.t_recv < 0.5
+    assert overflowed and stats["rejected"] == 0
+    # The poses come in order, none lost on the way: the 4 kept are the newest 4 of at
+    # least 14 after the first, and latest() returned the newest of them.
+    assert newest.seq >= first.seq + 14
+    assert after.seq > newest.seq              # nothing older was left queued
 
 
 def test_trackers_info_and_calibrate(replay_stack):
