@@ -4,11 +4,13 @@ zenoh client of the router (explicit tcp/127.0.0.1 endpoint, multicast off,
 shared memory off so frames cross real TCP links as between hosts).
 
 One scenario runs once (``stack``) and the tests check what it saw: the
-tracker is started first and picks the gateways up when they appear; poses
-come at about the depth rate without a growing lag; stopping the depth
-gateway gives ``imu_only`` poses, restarting it ``tracking`` again; stopping
-the IMU gateway leaves depth-only poses; the info and calibrate queryables
-answer; every process exits 0 on SIGTERM.
+tracker is started first and picks the gateways up when they appear; every
+depth frame is tracked or counted as dropped, the newest one winning, and
+every pose reaches the client in order; stopping the depth gateway gives
+``imu_only`` poses, restarting it ``tracking`` again; stopping the IMU
+gateway leaves depth-only poses; the info and calibrate queryables answer;
+every process exits 0 on SIGTERM.  Nothing here depends on the machine's
+speed (rates and latencies are bench/soak.py's figures).
 """
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ import threading
 import time
 from collections import Counter
 
+import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -28,21 +31,24 @@ from common.transport import (Keys, alive_services, free_port, loopback_args, lo
 from stack import HANG_BOUND_S, STACK_DB_CLIPS as DB_CLIPS, TRACKER, Processes, wait_until
 
 WINDOW_S = 4.0        # poses watched while everything runs
-DEPTH_HZ = 30.0       # the synthetic depth gateway's rate
+IMU_GONE_S = 0.5      # a frame this long after the IMU gateway stopped has no reading near it
 
 
 class Poses:
-    """A client session of the router keeping every pose with its receive time."""
+    """A client session of the router keeping every pose with its receive time, and
+    the stamp of every depth frame (``frames``: (seq, t) per gateway run)."""
 
     def __init__(self, port: int, prefix: str):
         self.keys = Keys(prefix)
         self.config = loopback_config(connect=[port], mode="client", shared_memory=False)
         self._got: list[tuple[float, bytes]] = []
+        self.frames: list[tuple[int, float]] = []
         self._lock = threading.Lock()
 
     def __enter__(self):
         self.session = zenoh.open(self.config).__enter__()
         self.session.declare_subscriber(self.keys.pose(TRACKER), self._add)
+        self.session.declare_subscriber(self.keys.depth("*"), self._add_frame)
         return self
 
     def __exit__(self, *exc):
@@ -51,6 +57,11 @@ class Poses:
     def _add(self, sample) -> None:
         with self._lock:
             self._got.append((time.time(), sample.payload.to_bytes()))
+
+    def _add_frame(self, sample) -> None:
+        m = msgpack.unpackb(sample.payload.to_bytes())
+        with self._lock:
+            self.frames.append((m["seq"], m["t"]))
 
     def between(self, since: float, until: float = np.inf) -> list[tuple[float, schema.Message]]:
         with self._lock:
@@ -113,6 +124,10 @@ def _scenario(procs: Processes, poses: Poses) -> dict:
     seen["depth_stopped"] = (time.time(), procs.stop("depth"))
     seen["imu_only_at"] = poses.wait_for(seen["depth_stopped"][0], "imu_only", timeout=10.0)
     assert seen["imu_only_at"], "no imu_only pose after the depth gateway stopped"
+    # An imu_only pose comes only with no depth frame queued: every frame of the first
+    # depth gateway is behind the tracker, and its counters are final for them.
+    seen["info_imu_only"] = poses.query(keys.info(TRACKER))
+    seen["first_frames"] = list(poses.frames)
     time.sleep(1.5)
 
     seen["depth_restarted"] = time.time()
@@ -136,33 +151,54 @@ def test_tracker_is_alive_before_any_gateway_and_picks_them_up(stack):
     assert seen["info"]["stats"]["frames_tracked"] > 0
 
 
-def test_poses_arrive_at_about_the_depth_rate(stack):
-    seen, poses = stack
-    got = poses.between(*seen["window"])
-    rate = len(got) / WINDOW_S
-    assert 0.5 * DEPTH_HZ <= rate <= 1.1 * DEPTH_HZ, rate
-    assert Counter(m.state for _, m in got)["tracking"] >= 0.9 * len(got)
-    seqs = [m.seq for _, m in got]
-    assert seqs == sorted(seqs)
+def frame_poses(poses: Poses, frames: list[tuple[int, float]], until: float = np.inf):
+    """The poses received before ``until`` that belong to one of ``frames`` (by t)."""
+    stamps = {t for _, t in frames}
+    return [m for _, m in poses.between(0.0, until) if m.t in stamps]
 
 
-def test_capture_to_pose_lag_does_not_grow(stack):
+def test_every_frame_is_tracked_or_dropped_and_every_pose_arrives(stack):
     seen, poses = stack
-    lag = np.array([t - m.t for t, m in poses.between(*seen["window"])])
-    third = len(lag) // 3
-    first, last = np.median(lag[:third]), np.median(lag[-third:])
-    assert 0.0 < first < 0.25 and last < first + 0.05, (first, last)
+    info = seen["info_imu_only"]
+    frames = seen["first_frames"]
+    # This client got the frames the gateway sent in order, as many as the tracker
+    # (reliable links; a late gateway skips frames, so their seqs may jump).
+    seqs = [s for s, _ in frames]
+    assert seqs == sorted(set(seqs))
+    depth = next(v for k, v in info["inputs"].items() if "/depth/" in k)
+    s = info["stats"]
+    assert depth["received"] == len(frames) > 0
+    assert depth["received"] == (s["frames_tracked"] + s["frames_dropped"]
+                                 + s["pipeline_errors"] + s["rejected"]), (depth, s)
+    # Every pose the tracker published reached the client, in order; one per tracked frame.
+    got = [m for _, m in poses.between(0.0, seen["imu_only_at"])]
+    assert [m.seq for m in got] == list(range(len(got)))
+    assert len(frame_poses(poses, frames, seen["imu_only_at"])) == s["frames_tracked"]
+    window = [m for _, m in poses.between(*seen["window"])]
+    assert window and Counter(m.state for m in window)["tracking"] >= 0.9 * len(window)
+
+
+def test_the_newest_frame_wins(stack):
+    """Newest wins, never a queue: the tracker holds one frame per camera, the frames it
+    tracked come in capture order, and the last frame sent, which nothing newer
+    replaced, is tracked."""
+    seen, poses = stack
+    depth = next(v for k, v in seen["info_imu_only"]["inputs"].items() if "/depth/" in k)
+    assert depth["per_key"] is True and depth["queued"] == 0
+    tracked = [m.t for m in frame_poses(poses, seen["first_frames"], seen["imu_only_at"])]
+    assert tracked == sorted(set(tracked))
+    assert tracked[-1] == seen["first_frames"][-1][1]
 
 
 def test_imu_only_while_the_depth_gateway_is_stopped(stack):
     seen, poses = stack
-    stopped, code = seen["depth_stopped"]
+    _, code = seen["depth_stopped"]
     assert code == 0
-    assert seen["imu_only_at"] - stopped < 2.5
-    during = poses.between(seen["imu_only_at"] + 0.1, seen["depth_restarted"])
+    # From the first imu_only pose to the restart: IMU poses only, never of an older bundle.
+    during = poses.between(seen["imu_only_at"], seen["depth_restarted"])
     assert {(m.state, m.lookup) for _, m in during} == {("imu_only", "inertial")}
-    span = seen["depth_restarted"] - seen["imu_only_at"]
-    assert 0.4 * 20.0 <= len(during) / span <= 1.2 * 20.0       # --imu-only-rate default
+    stamps = [m.t for _, m in during]
+    assert len(during) > 1 and stamps == sorted(stamps)
     stats = seen["info_end"]["stats"]
     assert stats["states"]["imu_only"] >= len(during)
 
@@ -179,8 +215,10 @@ def test_depth_only_poses_continue_when_the_imu_gateway_stops(stack):
     seen, poses = stack
     stopped, code = seen["imu_stopped"]
     assert code == 0
-    got = poses.between(stopped + 0.5, seen["end"])
-    assert len(got) / (seen["end"] - stopped - 0.5) >= 0.5 * DEPTH_HZ
+    # Poses of frames captured when no IMU reading was left: depth frames still tracked.
+    got = [(t, m) for t, m in poses.between(stopped, seen["end"]) if m.t > stopped + IMU_GONE_S]
+    stamps = {t for _, t in poses.frames}
+    assert got and all(m.t in stamps for _, m in got)
     lookups = Counter(m.lookup for _, m in got)
     # No IMU reading anywhere; a frame with too few extrema for the optical lookup is lost.
     assert set(lookups) <= {"optical", "none"} and lookups["optical"] >= 0.8 * len(got), lookups
@@ -193,7 +231,7 @@ def test_info_queryable_answers_with_the_counters(stack):
     assert info["kind"] == "tracker" and info["name"] == TRACKER
     assert info["zenoh"]["shared_memory"] is False
     s = info["stats"]
-    assert s["state"] == "tracking" and s["pose_rate_hz"] > 0.5 * DEPTH_HZ
+    assert s["state"] == "tracking" and s["pose_rate_hz"] > 0
     assert s["frames_tracked"] > 0 and s["frames_dropped"] >= 0 and s["rejected"] == 0
     assert s["imu_bundles"] > 0 and s["capture_to_publish"]["n"] > 0
     assert {"segment", "lookup", "optimize"} <= set(s["stages_ms"])
