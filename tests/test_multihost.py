@@ -12,9 +12,9 @@ would otherwise use), with a short lease (``LEASE_MS``) on every process so a
 silent link cut is noticed within about a second.  One scenario runs once
 (module fixture) and the tests check what it saw:
 
-1. steady state: poses reach the client host at about the depth rate;
+1. steady state: every pose reaches the client host, one per depth frame;
    capture → receipt latency at the client (all hosts share this machine's
-   clock, so the figure is exact);
+   clock, so the figure is exact; printed, not judged);
 2. the sensor host's link is cut for ``CUT_S`` and restored: liveliness seen
    from the client host loses both gateways during the cut and gets them
    back; tracking, the recording and the VMC stream resume by themselves,
@@ -23,7 +23,8 @@ silent link cut is noticed within about a second.  One scenario runs once
    the tracker's per-stream clock offsets take it up and the poses are
    tracked against truth as before.
 
-Figures are printed (``pytest -s``) and recorded in docs/reliability.md.
+Figures are printed (``pytest -s``) and recorded in docs/reliability.md; the checks
+are invariants (order, completeness, causality), not rates or latencies.
 
 Run as a script, this file is the client host's probe:
 ``python tests/test_multihost.py probe [zenoh options]`` answers JSON
@@ -47,7 +48,7 @@ import pytest
 
 import netns
 from common import config
-from common.recording import RecordingReader
+from common.recording import read_messages
 from common.tracker.database import PoseDatabase
 from common.tracker.metrics import joint_errors
 from stack import HANG_BOUND_S, STACK_DB_CLIPS, TRACKER, Processes, wait_until
@@ -58,8 +59,11 @@ PORT = 7447
 LEASE_MS = 1000       # zenoh lease on every process; keep-alives go out every lease/4
 CUT_S = 3.0           # how long the sensor host's link stays down
 WINDOW_S = 4.0        # poses watched in each steady phase
-DEPTH_HZ = 30.0       # the synthetic depth gateway's rate
 SKEW_S = 0.5          # the sensor host's clock error in phase 3
+# The median joint error of the poses tracked in a steady phase (the database holds the
+# tracked clip out; a phase is any 4 s of the looping clip): measured 16-33 mm in six
+# phases, 18-38 mm over every 4 s of the clip tracked offline.
+ERROR_BOUND_MM = 55.0
 RECOVERY_BOUND_S = 20.0   # a bound on a hang after the link returns, not a performance figure
 VMC_PORT = 39539
 RECORDED = ("pose/*", "imu/*")   # small streams; the IMU bundles' seq shows the gap
@@ -213,6 +217,7 @@ def scenario(hosts, tmp_path_factory):
         seen["poses"] = probe.poses(positions=True)
         seen["vmc"] = probe.ask("vmc")
         seen["recorder_info"] = probe.ask("info", name="rec")
+        seen["vmc_info"] = probe.ask("info", name="vmc")
         seen["truth"] = {round(t, 6): pos for t, pos in probe.ask("truth")}
     except AssertionError as exc:
         raise AssertionError(f"{exc}\n{procs.logs_text()}\n{(tmp / 'probe.log').read_text()}") \
@@ -299,16 +304,22 @@ def report(what: str, *, tag: str = "multihost", **figures) -> None:
 
 # --- the checks -------------------------------------------------------------------------------
 
-def test_poses_reach_the_client_host_at_the_depth_rate(scenario):
-    got = window_poses(scenario, scenario["window"])
-    rate = len(got) / WINDOW_S
-    states = Counter(p["state"] for p in got)
-    report("steady", rate_hz=round(rate, 1), states=dict(states))
-    # The tracker's rate is the CPU's (2 shared cores); the network owes every pose it
-    # published: consecutive seqs at the client.
+def one_pose_per_frame(seen: dict, got: list[dict]) -> None:
+    """Every pose of ``got`` arrived (consecutive seqs), each of its own depth frame (its
+    t is a truth message's, and no two share one)."""
     seqs = [p["seq"] for p in got]
-    assert len(got) >= WINDOW_S and rate <= 1.1 * DEPTH_HZ, rate
-    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "poses lost on the way"
+    assert got and seqs == list(range(seqs[0], seqs[0] + len(seqs))), "poses lost on the way"
+    stamps = [round(p["t"], 6) for p in got]
+    assert set(stamps) <= set(seen["truth"]) and stamps == sorted(set(stamps))
+
+
+def test_poses_reach_the_client_host_one_per_frame(scenario):
+    got = window_poses(scenario, scenario["window"])
+    states = Counter(p["state"] for p in got)
+    report("steady", rate_hz=round(len(got) / WINDOW_S, 1), states=dict(states))
+    # The tracker's rate is the CPU's (2 shared cores); the network owes every pose it
+    # published.
+    one_pose_per_frame(scenario, got)
     assert states["tracking"] >= 0.9 * len(got), states
     info = scenario["info_before"]
     assert info["zenoh"]["shared_memory"] is False and info["zenoh"]["mode"] == "client"
@@ -321,13 +332,13 @@ def test_capture_to_client_latency_is_measured(scenario):
     report("capture -> client host", n=len(lat), p50_ms=round(p50, 1), p99_ms=round(p99, 1),
            max_ms=round(lat.max(), 1))
     # One clock for every namespace: the figure is a true latency, so it is positive.
-    assert 0.0 < p50 <= p99 < 1000.0, (p50, p99)
+    assert lat.min() > 0.0
 
 
 def test_tracking_quality_across_hosts(scenario):
     err = errors_mm(scenario, window_poses(scenario, scenario["window"]))
     report("error against truth", frames=len(err), median_mm=round(float(np.median(err)), 1))
-    assert np.median(err) < 80.0
+    assert np.median(err) < ERROR_BOUND_MM
 
 
 def test_liveliness_shows_the_cut_off_gateways_gone_then_back(scenario):
@@ -352,16 +363,16 @@ def test_liveliness_shows_the_cut_off_gateways_gone_then_back(scenario):
 
 def test_tracking_resumes_by_itself_after_the_link_cut(scenario):
     s = scenario
-    assert s["tracking_after_s"] < RECOVERY_BOUND_S
     during = [p for p in s["poses"]
               if s["cut_at"] + LEASE_MS / 1e3 + 0.5 <= p["t_recv"] < s["restored_at"]]
     # Cut off from its sensors the tracker sends "lost" heartbeats (stamped when sent), and
-    # they keep reaching the client: the sensor host's dead links hold nobody else up.
+    # they keep reaching the client during the cut, every one of them: the sensor host's
+    # dead links hold nobody else up.
     delays = [p["t_recv"] - p["t"] for p in during]
     report("heartbeats during the cut", n=len(during),
            max_delay_ms=round(max(delays) * 1e3) if delays else None)
     assert during and {p["state"] for p in during} == {"lost"}
-    assert max(delays) < 0.5, delays
+    assert all(p["t"] >= s["cut_at"] for p in during)          # sent during the cut
     after = [p for p in s["poses"]
              if s["restored_at"] + s["tracking_after_s"] + 1.0 <= p["t_recv"] < s["skew_stop"]]
     states = Counter(p["state"] for p in after)
@@ -384,32 +395,42 @@ def test_gateways_with_a_skewed_clock_are_still_tracked(scenario):
     report("sensor clock +0.5 s", rate_hz=round(len(got) / WINDOW_S, 1), states=dict(states),
            stamps_ahead_ms=round(ahead * 1e3, 1), median_error_mm=round(float(np.median(err)), 1),
            tracker_offsets_ms={k.rsplit("/", 2)[-2]: v["offset_ms"] for k, v in offsets.items()})
+    # The fastest frame's latency is positive and far below the skew.
     assert 0.0 < ahead < SKEW_S, ahead
-    assert len(got) >= WINDOW_S and states["tracking"] >= 0.9 * len(got), states
-    assert np.median(err) < 80.0
+    one_pose_per_frame(s, got)
+    assert states["tracking"] >= 0.9 * len(got), states
+    assert np.median(err) < ERROR_BOUND_MM
     for key, clock in offsets.items():
-        # offset + latency floor: -0.5 s plus a few ms for each stream
-        assert -SKEW_S < clock["offset_ms"] / 1e3 < -SKEW_S + 0.1, (key, clock)
+        # offset = -skew + the stream's latency floor (positive, far below the skew)
+        assert -SKEW_S < clock["offset_ms"] / 1e3 < -SKEW_S / 2, (key, clock)
 
 
 def test_the_recording_on_the_client_host_stays_readable_and_shows_the_gap(scenario):
     s = scenario
     imu_key = f"{s['prefix']}/imu/body0"
-    recv = {"pose": [], "imu": []}
-    for key, t_recv, _payload in RecordingReader(s["recording"]):
+    recv, seqs = {"pose": [], "imu": []}, {"pose": [], "imu": []}
+    for key, t_recv, msg in read_messages(s["recording"]):
         recv[key.split("/")[-2]].append(t_recv)
+        seqs[key.split("/")[-2]].append(msg.seq)
     imu = np.array(recv["imu"])
     around_cut = imu[(imu > s["cut_at"] - 1.0) & (imu < s["skew_stop"])]
-    gap = np.diff(around_cut).max()
+    gap_at = int(np.argmax(np.diff(around_cut)))
+    gap = around_cut[gap_at + 1] - around_cut[gap_at]
     stats = s["recorder_info"]["stats"]["keys"][imu_key]
     report("recording", poses=len(recv["pose"]), imu_bundles=len(imu),
            imu_gap_s=round(float(gap), 2), recorder_lost=stats["lost"],
            recorder_restarts=stats["restarts"])
-    # The longest silence of the IMU stream is the cut (and the reconnection after it).
-    assert CUT_S - LEASE_MS / 1e3 <= gap <= CUT_S + RECOVERY_BOUND_S, gap
-    assert around_cut[-1] > s["restored_at"] + s["tracking_after_s"]     # recording went on
-    assert stats["lost"] >= 0.5 * 100 * (gap - 1.0)                   # 100 Hz bundles missed
-    assert len(recv["pose"]) >= 0.5 * len(s["poses"])
+    # The longest silence of the IMU stream is the cut: nothing crossed it for at least
+    # the cut less a lease, and the recording went on after it.
+    assert CUT_S - LEASE_MS / 1e3 <= gap, gap
+    assert around_cut[-1] > s["restored_at"] + s["tracking_after_s"]
+    # The bundles sent during the cut are missing from the recording's seqs, and the
+    # recorder counted them lost.
+    first = np.flatnonzero(imu == around_cut[0])[0]
+    before, after = seqs["imu"][first + gap_at], seqs["imu"][first + gap_at + 1]
+    assert after - before - 1 > 0 and stats["lost"] >= after - before - 1, (before, after)
+    # The cut was on the sensor host only: the recorder lost no pose.
+    assert seqs["pose"] == list(range(seqs["pose"][0], seqs["pose"][0] + len(seqs["pose"])))
 
 
 def test_the_vmc_stream_resumes_after_the_link_cut(scenario):
@@ -423,9 +444,13 @@ def test_the_vmc_stream_resumes_after_the_link_cut(scenario):
         figures[what] = (frames, poses)
         report(f"VMC frames {what}", hz=round(frames / (t1 - t0), 1), frames=frames,
                poses_at_the_probe=poses)
-    # The bridge on the same host sends a frame for (nearly) every pose the probe gets.
-    assert all(poses > 0 and frames >= 0.8 * poses for frames, poses in figures.values()), \
-        figures
+    # The bridge sent frames before the cut and again after it; every pose it took is a
+    # frame sent or a skip it counted (one may be between the two counts).
+    assert all(frames > 0 and poses > 0 for frames, poses in figures.values()), figures
+    bridge = s["vmc_info"]["stats"]
+    skipped = bridge["skipped_rate"] + bridge["other_tracker"] + bridge["unusable"]
+    assert 0 <= bridge["poses_in"] - bridge["frames_sent"] - skipped <= 1, bridge
+    assert len(vmc) <= bridge["frames_sent"]
 
 
 def test_every_process_exits_0(scenario):
