@@ -29,7 +29,7 @@ from common.tracker.segmentation import segment_rendered
 
 N_EPS = 5
 # Person pixels above which the graph is built on a coarser grid (docs/tracker_stages.md §2).
-PIXEL_BUDGET = 10_000
+PIXEL_BUDGET = 7_000
 
 
 class GeodesicError(ValueError):
