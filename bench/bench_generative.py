@@ -1,7 +1,7 @@
 """Time tracker stages 5-7 (visibility, two local optimisations, late fusion) and
 measure how well they recover the pose, on simulated frames (320x240).
 
-Scene: mocap clips placed before the simulated Kinect (``common.synthetic``),
+Scene: mocap clips placed before the simulated Kinect (``common.sim.rig``),
 one of them turned sideways, rendered with the *render* mesh (the tracker
 fits its own, coarser mesh) and passed through the depth model; stages 1-2
 (segmentation, 50 geodesic extrema) as the pipeline runs them.  The
@@ -25,9 +25,9 @@ from common.body import BodyModel
 from common.config import data_dir
 from common.motion import load_motion
 from common.render import new_result, render_into
-from common.sim_depth import DEPTH_SCALE
+from common.sim.depth_model import DEPTH_SCALE
+from common.sim.rig import SyntheticRig
 from common.skeleton import EVAL_INDEX, N_PARAMS, local_to_params
-from common.synthetic import SyntheticRig
 from common.tracker.energy import PoseModel, correspond, observe
 from common.tracker.fusion import fuse
 from common.tracker.geodesic import geodesic_extrema

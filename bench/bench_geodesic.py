@@ -2,7 +2,7 @@
 
 Scene: the body model's render mesh in its rest pose (A-pose), turned and
 moved a little from frame to frame (yaw ±60°, 2.5-3.0 m, ±0.3 m sideways),
-rendered and passed through the Kinect v1 model of ``common.sim_depth``
+rendered and passed through the Kinect v1 model of ``common.sim.depth_model``
 (floor, back wall at 4.2 m, noise, shadow, flying pixels).  Prints ms per
 frame (median, p95) over FRAMES frames on one thread, JIT and the first
 (background-fitting) frame excluded, for segmentation, extrema on the full
@@ -19,7 +19,7 @@ from common import quat
 from common.body import BodyModel
 from common.camera import kinect_v1
 from common.render import render
-from common.sim_depth import DEPTH_SCALE, DepthSensorModel
+from common.sim.depth_model import DEPTH_SCALE, DepthSensorModel
 from common.tracker.geodesic import geodesic_extrema
 from common.tracker.segmentation import Segmenter
 

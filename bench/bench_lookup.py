@@ -34,9 +34,9 @@ from common.body import BodyModel
 from common.config import data_dir
 from common.motion import load_motion
 from common.sensors import MOUNTS, virtual_sensors
-from common.sim_depth import DEPTH_SCALE
+from common.sim.depth_model import DEPTH_SCALE
+from common.sim.rig import SyntheticRig
 from common.skeleton import EVAL_INDEX, PARENTS, fk, local_to_params, params_to_local
-from common.synthetic import SyntheticRig
 from common.tracker import lookup as lk
 from common.tracker.database import HOLDOUT, BuildSettings, PoseDatabase, clip_files
 from common.tracker.features import (END_EFFECTORS, BodySurface, heading_of, heading_quat,

@@ -3,7 +3,7 @@
 Scene: the body model's render mesh in its rest pose (A-pose) facing the
 camera at 4.0 m down to 0.6 m, a few turns (±30°) and small sideways steps
 per distance, rendered and passed through the Kinect v1 model of
-``common.sim_depth`` (its near limit lowered to 0.3 m so that the nearest
+``common.sim.depth_model`` (its near limit lowered to 0.3 m so that the nearest
 bodies are measured).  The person's pixels are the body's pixels the sensor
 measured (``segment_rendered`` on the noisy depth with the body's mask), so
 every distance gives the graph stage 2 would see; the Segmenter, whose room
@@ -30,7 +30,7 @@ from common import quat
 from common.body import BodyModel
 from common.camera import kinect_v1
 from common.render import render
-from common.sim_depth import DEPTH_SCALE, DepthSensorModel, KinectParams
+from common.sim.depth_model import DEPTH_SCALE, DepthSensorModel, KinectParams
 from common.tracker.geodesic import PIXEL_BUDGET, extrema_from_depth, geodesic_extrema
 from common.tracker.segmentation import Segmenter, segment_rendered
 

@@ -9,8 +9,8 @@ import time
 
 import numpy as np
 
-from common import schema
 from common.skeleton import JOINTS, PARENTS
+from common.wire import schema
 
 
 def scene_depth(rng: np.random.Generator, width=320, height=240) -> np.ndarray:

@@ -8,7 +8,7 @@ import numpy as np
 
 from common.camera import kinect_v1
 from common.kernels import depth_noise
-from common.sim_depth import DepthSensorModel, KinectParams
+from common.sim.depth_model import DepthSensorModel, KinectParams
 
 
 def _person(intr) -> np.ndarray:

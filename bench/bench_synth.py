@@ -16,8 +16,8 @@ from common.body import BodyModel
 from common.camera import kinect_v1
 from common.motion import load_motion
 from common.render import new_result, render_into
-from common.synthetic import RigSettings, SyntheticRig
-from services.synth import synthesize
+from common.sim.rig import RigSettings, SyntheticRig
+from common.sim.synthesis import synthesize
 
 CLIP = "cmu_mb/05/05_02.bvh.gz"
 

@@ -51,7 +51,7 @@ def turned_share(rec: Path) -> float:
     """Share of frames whose true Hips heading is more than TURNED_DEG off facing the camera."""
     import numpy as np
 
-    from common.recording import read_messages
+    from common.wire.recording import read_messages
     from common.tracker.features import heading_of
 
     h = np.array([heading_of(m.rotation[0]) for _, _, m in read_messages(rec, "fusepose/truth")])

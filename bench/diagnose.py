@@ -33,8 +33,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from common import config, quat, schema
-from common.recording import RecordingReader, read_messages
+from common import config, quat
 from common.skeleton import EVAL_INDEX, Skeleton, local_to_params
 from common.tracker import lookup
 from common.tracker.database import PoseDatabase
@@ -44,6 +43,8 @@ from common.tracker.features import heading_of, heading_quat
 from common.tracker.metrics import IN_VIEW_MIN
 from common.tracker.session import TrackingSession
 from common.tracker.variants import NAMES as VARIANTS
+from common.wire import schema
+from common.wire.recording import RecordingReader, read_messages
 
 DEFAULT_DIR = config.cache_dir() / "benchmark" / "recordings"
 

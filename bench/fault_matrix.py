@@ -64,11 +64,11 @@ from stack import (HANG_BOUND_S, STACK_DB_CLIPS, TRACKER, Processes,  # noqa: E4
 
 from clients.api import PoseClient  # noqa: E402
 from common import config  # noqa: E402
-from common.rec_info import SeqGaps  # noqa: E402
-from common.recording import MAX_OBJECT_BYTES, RecordingError, RecordingReader  # noqa: E402
+from common.net.transport import free_port, loopback_args  # noqa: E402
 from common.sources.replay import plan_replay  # noqa: E402
 from common.tracker.database import PoseDatabase  # noqa: E402
-from common.transport import free_port, loopback_args  # noqa: E402
+from common.wire.rec_info import SeqGaps  # noqa: E402
+from common.wire.recording import MAX_OBJECT_BYTES, RecordingError, RecordingReader  # noqa: E402
 
 GATEWAYS = {"depth": "gwd", "imu": "gwi"}   # process name -> service name
 RECORDER = "rec"

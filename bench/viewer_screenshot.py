@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from stack import HANG_BOUND_S, ReplayStack  # noqa: E402  (tests/ is not a package)
 
-from common.transport import free_port  # noqa: E402
+from common.net.transport import free_port  # noqa: E402
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",

@@ -24,11 +24,11 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from common import schema
-from common.service import Inbox, subscribe
+from common.net.service import Inbox, subscribe
+from common.net.transport import (DEFAULT_PREFIX, Keys, TransportError, add_zenoh_args,
+                                  alive_services, check_name, config_from_args, query_json)
 from common.skeleton import JOINTS, PARENTS
-from common.transport import (DEFAULT_PREFIX, Keys, TransportError, add_zenoh_args,
-                              alive_services, check_name, config_from_args, query_json)
+from common.wire import schema
 
 DEFAULT_BUFFER = 256     # poses (8.5 s at 30 Hz) kept for a caller that falls behind
 

@@ -25,9 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from common import quat, schema
-from common.recording import RecordingError, RecordingReader
+from common import quat
 from common.skeleton import JOINTS, Skeleton, fk_reference
+from common.wire import schema
+from common.wire.recording import RecordingError, RecordingReader
 
 UNITS = {"cm": 100.0, "m": 1.0}   # BVH file units per metre
 FRAMES = ("camera", "world")

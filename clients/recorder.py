@@ -37,13 +37,13 @@ from pathlib import Path
 
 import zenoh
 
-from common import schema
-from common.rec_info import SeqGaps
-from common.recording import MAX_OBJECT_BYTES, RecordingError, RecordingReader, RecordingWriter
-from common.service import Delivery, RateMeter, Service, ServiceStopped
+from common.net.service import Delivery, RateMeter, Service, ServiceStopped
+from common.net.transport import (Keys, TransportError, add_zenoh_args, check_name,
+                                  config_from_args, zenoh_message)
 from common.skeleton import Skeleton
-from common.transport import (Keys, TransportError, add_zenoh_args, check_name,
-                              config_from_args, zenoh_message)
+from common.wire import schema
+from common.wire.rec_info import SeqGaps
+from common.wire.recording import MAX_OBJECT_BYTES, RecordingError, RecordingReader, RecordingWriter
 
 log = logging.getLogger("fusepose.recorder")
 

@@ -50,9 +50,10 @@ from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message import OscMessage
 from pythonosc.osc_message_builder import OscMessageBuilder
 
-from common import quat, schema
-from common.service import RateMeter, Service, ServiceStopped
-from common.transport import TransportError, add_zenoh_args, check_name, config_from_args
+from common import quat
+from common.net.service import RateMeter, Service, ServiceStopped
+from common.net.transport import TransportError, add_zenoh_args, check_name, config_from_args
+from common.wire import schema
 
 log = logging.getLogger("fusepose.vmc")
 

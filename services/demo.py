@@ -32,14 +32,15 @@ from pathlib import Path
 
 import numpy as np
 
-from common import config, schema
+from common import config
 from common.config import DEFAULT_CLIP
-from common.rec_info import summarize
-from common.service import LatencyWindow, Service, ServiceStopped
+from common.net.service import LatencyWindow, Service, ServiceStopped
+from common.net.transport import (Keys, TransportError, free_port, loopback_args, loopback_config,
+                                  query_json)
+from common.sim.synthesis import SynthError, synthesize
 from common.tracker.metrics import joint_errors
-from common.transport import (Keys, TransportError, free_port, loopback_args, loopback_config,
-                              query_json)
-from services.synth import SynthError, synthesize
+from common.wire import schema
+from common.wire.rec_info import summarize
 
 LIVE_SECONDS = 20.0
 OFFLINE_SECONDS = 5.0

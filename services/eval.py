@@ -15,14 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
-from common import config, schema
-from common.recording import RecordingError, RecordingReader, RecordingWriter
+from common import config
 from common.skeleton import EVAL_JOINTS, Skeleton
 from common.tracker.database import DatabaseError, PoseDatabase
 from common.tracker.factory import TrackerBuildError, TrackerFactory, tracker_factory
 from common.tracker.metrics import IN_VIEW_MIN, SequenceErrors, joint_errors
 from common.tracker.session import TrackingSession
 from common.tracker.variants import NAMES as VARIANTS
+from common.wire import schema
+from common.wire.recording import RecordingError, RecordingReader, RecordingWriter
 
 PLOT_JOINTS = ("Head", "LeftHand", "RightHand", "LeftForeArm", "RightForeArm",
                "LeftFoot", "RightFoot", "LeftLeg", "RightLeg", "Spine1")

@@ -24,11 +24,11 @@ import msgpack
 
 from common import config
 from common.config import DataError
+from common.net.service import RateMeter, Service, ServiceStopped
+from common.net.transport import Keys, TransportError, add_zenoh_args, check_name, config_from_args
 from common.sensors import IMU_NAMES
-from common.service import RateMeter, Service, ServiceStopped
 from common.sources import (DeviceLost, Outgoing, Source, SourceError, SourceExhausted,
                             SourceUnavailable, Tally)
-from common.transport import Keys, TransportError, add_zenoh_args, check_name, config_from_args
 
 log = logging.getLogger("fusepose.gateway")
 
@@ -133,7 +133,7 @@ def depth_source(args) -> Source:
         raise SourceError(f"--fps must be > 0, got {args.fps}")
     if args.source == "synthetic":
         from common.camera import kinect_v1
-        from common.synthetic import RigSettings
+        from common.sim.rig import RigSettings
         w, h = _resolution(args.resolution, (320, 240))
         try:
             kinect_v1(w, h)
@@ -156,8 +156,8 @@ def imu_source(args) -> Source:
         return _replay(args, ("imu",))
     if args.source == "synthetic":
         from common.sensors import SensorModelError
-        from common.sim_imu import ImuParams
-        from common.synthetic import RigSettings
+        from common.sim.imu_model import ImuParams
+        from common.sim.rig import RigSettings
         try:
             params = ImuParams(rate_hz=args.rate)
         except SensorModelError as exc:
@@ -264,7 +264,7 @@ def recording_facts(source: Source) -> dict:
         return {"actor": source.rig.motion.skeleton.to_meta()}
     if source.kind != "replay":
         return {}
-    from common.recording import RecordingReader
+    from common.wire.recording import RecordingReader
     meta = RecordingReader(source.path).meta
     facts = {"actor": meta["actor"]} if "actor" in meta else {}
     fps = meta.get("fps")

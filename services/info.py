@@ -4,8 +4,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from common.rec_info import summarize
-from common.recording import RecordingError
+from common.wire.rec_info import summarize
+from common.wire.recording import RecordingError
 
 
 def main(args: argparse.Namespace) -> int:

@@ -18,8 +18,8 @@ import threading
 
 import zenoh
 
-from common.service import Service
-from common.transport import TransportError, add_zenoh_args, config_from_args
+from common.net.service import Service
+from common.net.transport import TransportError, add_zenoh_args, config_from_args
 
 log = logging.getLogger(__name__)
 

@@ -38,16 +38,17 @@ import threading
 import time
 from pathlib import Path
 
-from common import config, schema
+from common import config
 from common.config import DataError
-from common.service import Service, ServiceStopped
+from common.net.service import Service, ServiceStopped
+from common.net.transport import Keys, TransportError, add_zenoh_args, check_name, config_from_args
 from common.skeleton import Skeleton
 from common.tracker.database import DatabaseError, PoseDatabase
 from common.tracker.factory import TrackerBuildError, tracker_factory
 from common.tracker.live import LiveSettings, LiveSettingsError, LiveTracker
-from common.tracker.warm_up import warm_up
 from common.tracker.variants import NAMES as VARIANTS
-from common.transport import Keys, TransportError, add_zenoh_args, check_name, config_from_args
+from common.tracker.warm_up import warm_up
+from common.wire import schema
 
 log = logging.getLogger("fusepose.tracker")
 
@@ -76,7 +77,7 @@ def load_actor(args: argparse.Namespace, data: Path) -> tuple[Skeleton, str]:
             meta = json.loads(path.read_text())
             return Skeleton.from_meta(meta), f"file {path.name}"
         if args.actor_from:
-            from common.recording import RecordingError, RecordingReader
+            from common.wire.recording import RecordingError, RecordingReader
             path = Path(args.actor_from)
             if not path.is_file():
                 raise TrackerSetupError(f"--actor-from {path}: no such recording")

@@ -7,7 +7,7 @@ import sys
 import threading
 import time
 
-from common import schema
+from common.wire import schema
 
 
 def poll_until(condition, timeout: float, step: float = 0.05):

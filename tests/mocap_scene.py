@@ -6,8 +6,8 @@ import numpy as np
 from common import config
 from common.body import BodyModel
 from common.motion import load_motion
+from common.sim.rig import SyntheticRig
 from common.skeleton import local_to_params
-from common.synthetic import SyntheticRig
 from common.tracker.energy import PoseModel
 
 HIPS_Z_M = 2.7   # the hips this far from the camera

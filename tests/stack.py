@@ -17,8 +17,8 @@ from pathlib import Path
 
 from clients.api import PoseClient
 from common import config
+from common.net.transport import free_port, loopback_args
 from common.tracker.database import PoseDatabase
-from common.transport import free_port, loopback_args
 
 ROOT = Path(__file__).resolve().parent.parent
 HANG_BOUND_S = 45.0   # a bound on a hang (start-up, cold caches), not a performance figure

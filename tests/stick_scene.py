@@ -1,7 +1,7 @@
 """A small analytic person for the stage-1/2 tests: a stick figure of capsules.
 
 Rendered per pixel by exact ray-capsule intersection into a clean depth
-image (metres, 0 = none); ``common.sim_depth`` puts it before the floor and
+image (metres, 0 = none); ``common.sim.depth_model`` puts it before the floor and
 wall and adds the Kinect effects.
 """
 from __future__ import annotations

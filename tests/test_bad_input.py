@@ -36,12 +36,12 @@ import pytest
 import zenoh
 from websockets.sync.client import connect as ws_connect
 
-from common import schema
-from common.rec_info import SeqGaps
-from common.recording import RecordingReader
+from common.net.transport import Keys, free_port, loopback_config
 from common.sensors import IMU_NAMES
 from common.skeleton import JOINTS, PARENTS
-from common.transport import Keys, free_port, loopback_config
+from common.wire import schema
+from common.wire.rec_info import SeqGaps
+from common.wire.recording import RecordingReader
 from services import cli
 from stack import HANG_BOUND_S, TRACKER, wait_until
 

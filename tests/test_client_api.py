@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from clients.api import PoseClient
-from common import schema
+from common.net.transport import TransportError
 from common.skeleton import JOINTS, PARENTS
-from common.transport import TransportError
+from common.wire import schema
 from stack import HANG_BOUND_S, TRACKER, wait_until
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common.transport import Keys, add_zenoh_args, config_from_args, describe_config, free_port
+from common.net.transport import Keys, add_zenoh_args, config_from_args, describe_config, free_port
 from services import router
 from test_router import MILESTONE, Child, HANG_BOUND_S, stats_of, unique_prefix, until
 

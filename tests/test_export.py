@@ -15,11 +15,12 @@ from clients import export
 from clients.export import (ExportError, UNITS, csv_header, fk_error, frame_numbers,
                             poses_to_bvh, read_poses, rest_offsets, to_world, write_bvh,
                             write_csv)
-from common import config, schema
+from common import config
 from common.bvh import bvh_fk, load_bvh
 from common.motion import load_motion
-from common.recording import RecordingReader, RecordingWriter
 from common.skeleton import JOINTS, PARENTS, Skeleton, fk_reference
+from common.wire import schema
+from common.wire.recording import RecordingReader, RecordingWriter
 from services import cli
 from stack import HANG_BOUND_S, ROOT, TRACKER, synth_recording
 

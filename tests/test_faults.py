@@ -18,8 +18,8 @@ import sys
 import numpy as np
 import pytest
 
-from common import schema
 from common.sensors import IMU_NAMES
+from common.wire import schema
 from services.gateway import silenced
 from stack import ROOT
 

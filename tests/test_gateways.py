@@ -15,18 +15,19 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import config, quat, schema
+from common import config, quat
 from common.body import BodyModel
+from common.config import DEFAULT_CLIP
 from common.motion import load_motion
-from common.recording import RecordingReader, read_messages
-from common.sim_imu import ImuParams
+from common.net.transport import free_port, loopback_args, loopback_config, query_json
+from common.sim.imu_model import ImuParams
+from common.sim.rig import RigSettings
+from common.sim.synthesis import synthesize
 from common.sources import SourceExhausted
 from common.sources.replay import ReplaySource
 from common.sources.synthetic import LoopingRig, clip_anchor, live_rig
-from common.synthetic import RigSettings
-from common.transport import free_port, loopback_args, loopback_config, query_json
-from common.config import DEFAULT_CLIP
-from services.synth import synthesize
+from common.wire import schema
+from common.wire.recording import RecordingReader, read_messages
 
 ROOT = Path(__file__).resolve().parent.parent
 HANG_BOUND_S = 30.0   # a bound on a hang (start-up with JIT caches), not a performance figure

@@ -7,7 +7,7 @@ from scipy.sparse.csgraph import dijkstra
 import stick_scene
 from common.camera import kinect_v1
 from common.kernels import geodesic as kernel
-from common.sim_depth import DepthSensorModel
+from common.sim.depth_model import DepthSensorModel
 from common.tracker.geodesic import PIXEL_BUDGET, GeodesicError, extrema_from_depth, geodesic_extrema
 from common.tracker.segmentation import Segmenter, segment_rendered
 

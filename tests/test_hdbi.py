@@ -9,21 +9,22 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from common import config, quat, schema
+from common import config, quat
+from common.wire import schema
 from mocap_scene import posed_truth
 from common.kernels import energy as kernel
-from common.recording import RecordingReader
 from common.sensors import BONE_AXIS, IMU_NAMES, virtual_sensors
+from common.sim.synthesis import synthesize
 from common.skeleton import DOF_NAMES, DOF_TRANSLATION, N_PARAMS, Skeleton
 from common.tracker.database import PoseDatabase
-from common.tracker.factory import tracker_factory
 from common.tracker.energy import (EnergyError, PoseModel, correspond, energy, energy_fixed,
                                    observe, orientation_targets)
+from common.tracker.factory import tracker_factory
 from common.tracker.optimize import Solver
 from common.tracker.pipeline import Tracker, TrackerSettings
 from common.tracker.session import TrackingSession
 from common.tracker.visibility import VisibilityModel
-from services.synth import synthesize
+from common.wire.recording import RecordingReader
 
 DB_CLIPS = ["13_09", "13_18", "13_26", "07_01"]
 ARMS = ("larm", "rarm")

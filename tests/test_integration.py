@@ -24,10 +24,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from common import config, schema
+from common import config
+from common.net.transport import (Keys, alive_services, free_port, loopback_args, loopback_config,
+                                  query_json)
 from common.tracker.database import PoseDatabase
-from common.transport import (Keys, alive_services, free_port, loopback_args, loopback_config,
-                              query_json)
+from common.wire import schema
 from stack import HANG_BOUND_S, STACK_DB_CLIPS as DB_CLIPS, TRACKER, Processes, wait_until
 
 WINDOW_S = 4.0        # poses watched while everything runs

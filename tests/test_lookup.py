@@ -10,7 +10,7 @@ from common.config import data_dir
 from common.motion import load_motion
 from common.render import render
 from common.sensors import virtual_sensors
-from common.sim_depth import DEPTH_SCALE, DepthSensorModel
+from common.sim.depth_model import DEPTH_SCALE, DepthSensorModel
 from common.skeleton import EVAL_INDEX, fk, local_to_params, params_to_local
 from common.tracker import lookup as lk
 from common.tracker.database import PoseDatabase, clip_files

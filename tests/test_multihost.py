@@ -48,9 +48,9 @@ import pytest
 
 import netns
 from common import config
-from common.recording import read_messages
 from common.tracker.database import PoseDatabase
 from common.tracker.metrics import joint_errors
+from common.wire.recording import read_messages
 from stack import HANG_BOUND_S, STACK_DB_CLIPS, TRACKER, Processes, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -493,8 +493,8 @@ class ProbeServer:
                 self.vmc.append(time.time())
 
     def answer(self, request: dict):
-        from common import schema
-        from common.transport import alive_services, query_json
+        from common.wire import schema
+        from common.net.transport import alive_services, query_json
         cmd = request["cmd"]
         if cmd == "alive":
             return sorted(alive_services(self.session, self.keys))
@@ -523,7 +523,7 @@ def probe_main(argv: list[str]) -> int:
     kind, name]), ``vmc`` (receive times of the VMC pose frames that came to
     UDP ``--vmc-port`` on 127.0.0.1)."""
     from clients.api import PoseClient
-    from common.transport import Keys, add_zenoh_args, config_from_args, open_session
+    from common.net.transport import Keys, add_zenoh_args, config_from_args, open_session
     parser = add_zenoh_args(argparse.ArgumentParser())
     parser.add_argument("--vmc-port", type=int, help="listen for VMC frames on this UDP port")
     args = parser.parse_args(argv)

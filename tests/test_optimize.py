@@ -9,7 +9,7 @@ import pytest
 from mocap_scene import posed_truth
 from common.kernels.descent import _limit
 from common.render import render
-from common.sim_depth import DEPTH_SCALE, DepthSensorModel
+from common.sim.depth_model import DEPTH_SCALE, DepthSensorModel
 from common.skeleton import DOF_NAMES, EVAL_INDEX, LIMITS, N_PARAMS
 from common.tracker.energy import EnergyError, Observation, PoseModel, energy, observe
 from common.tracker.fusion import fuse

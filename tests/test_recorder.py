@@ -15,13 +15,13 @@ import pytest
 import zenoh
 
 from clients.recorder import Recorder, RecorderError, resolve_keys, source_meta
-from common import schema
-from common.rec_info import REORDER_WINDOW, SeqGaps, summarize
-from common.recording import MAX_OBJECT_BYTES, RecordingReader, read_messages
-from common.service import Delivery
+from common.net.service import Delivery
+from common.net.transport import Keys, loopback_config
 from common.skeleton import JOINTS
 from common.sources.replay import ReplaySource
-from common.transport import Keys, loopback_config
+from common.wire import schema
+from common.wire.rec_info import REORDER_WINDOW, SeqGaps, summarize
+from common.wire.recording import MAX_OBJECT_BYTES, RecordingReader, read_messages
 from services import cli
 from services.gateway import recording_facts
 from stack import HANG_BOUND_S, ROOT, TRACKER, wait_until

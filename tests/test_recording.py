@@ -14,9 +14,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from common import schema
-from common.recording import (FORMAT, RecordingError, RecordingReader, RecordingWriter,
-                              open_recording, read_messages)
+from common.wire import schema
+from common.wire.recording import (FORMAT, RecordingError, RecordingReader, RecordingWriter,
+                                   open_recording, read_messages)
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 IMU_NAMES = ("root", "larm", "rarm", "lleg", "rleg", "head")
@@ -150,8 +150,8 @@ def test_truncated_header_is_an_error(tmp_path):
 CHILD = """
 import sys
 import numpy as np
-from common import schema
-from common.recording import RecordingWriter
+from common.wire import schema
+from common.wire.recording import RecordingWriter
 
 image = np.arange(320 * 240, dtype=np.uint16).reshape(240, 320)
 with RecordingWriter(sys.argv[1], {"who": "child"}) as writer:

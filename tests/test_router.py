@@ -22,9 +22,9 @@ import pytest
 import zenoh
 
 from helpers import ScriptChild, poll_until, publish_imu, receive_imu
-from common.service import Service, ServiceStopped
-from common.transport import (Keys, TransportError, add_zenoh_args, alive_services,
-                              config_from_args, free_port, open_session, query_json)
+from common.net.service import Service, ServiceStopped
+from common.net.transport import (Keys, TransportError, add_zenoh_args, alive_services,
+                                  config_from_args, free_port, open_session, query_json)
 from services import router
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy" / "zenoh"

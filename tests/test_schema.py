@@ -9,10 +9,10 @@ import msgpack
 import numpy as np
 import pytest
 
-from common import schema
-from common.schema import (DepthFrame, ImuBundle, PoseMessage, RejectCounter, SchemaError,
-                           decode, decode_depth, decode_imu, decode_pose, encode)
 from common.skeleton import JOINTS, PARENTS
+from common.wire import schema
+from common.wire.schema import (DepthFrame, ImuBundle, PoseMessage, RejectCounter, SchemaError,
+                                decode, decode_depth, decode_imu, decode_pose, encode)
 
 IMU_NAMES = ("root", "larm", "rarm", "lleg", "rleg", "head")
 

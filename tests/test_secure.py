@@ -42,10 +42,11 @@ import pytest
 import zenoh
 
 import netns
-from common import config, schema
+from common import config
 from common.camera import kinect_v1
+from common.net.transport import Keys, add_zenoh_args, config_from_args, describe_config, free_port
 from common.tracker.database import PoseDatabase
-from common.transport import Keys, add_zenoh_args, config_from_args, describe_config, free_port
+from common.wire import schema
 from services import router
 from stack import HANG_BOUND_S, STACK_DB_CLIPS, TRACKER, wait_until
 from test_multihost import HostProcesses, Probe, need_netns, report as _report

@@ -7,7 +7,7 @@ from scipy.sparse.csgraph import connected_components
 import stick_scene
 from common.camera import kinect_v1
 from common.kernels.segment import plane_hypotheses
-from common.sim_depth import DepthSensorModel, KinectParams, Scene
+from common.sim.depth_model import DepthSensorModel, KinectParams, Scene
 from common.tracker.segmentation import (SegmentationError, SegmentParams, Segmenter,
                                          background_depth, rays, segment_rendered)
 

@@ -417,8 +417,8 @@ class Lines:
 
 def _run_serial_gateway(tmp_path, protocol: str, gateway_args: list[str]):
     import zenoh
-    from common import schema
-    from common.transport import free_port, loopback_args, loopback_config, query_json
+    from common.wire import schema
+    from common.net.transport import free_port, loopback_args, loopback_config, query_json
 
     link = tmp_path / "ttyIMU"
     prefix = f"fpser{os.getpid()}{protocol}"

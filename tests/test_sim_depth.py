@@ -8,7 +8,7 @@ import pytest
 from common.camera import kinect_v1
 from common.kernels import depth_noise as dn
 from common.sensors import SensorModelError
-from common.sim_depth import DEPTH_SCALE, DepthSensorModel, KinectParams, Scene
+from common.sim.depth_model import DEPTH_SCALE, DepthSensorModel, KinectParams, Scene
 
 INTR = kinect_v1(320, 240)
 # every effect except the one under test switched off

@@ -8,7 +8,7 @@ import pytest
 from common import quat
 from common.sensors import (BONE_AXIS, IMU_BONES, IMU_NAMES, MOUNTS, SensorModelError,
                             virtual_sensors)
-from common.sim_imu import W_CAMERA_TO_IMU, ImuParams, ImuSensorModel, simulate
+from common.sim.imu_model import W_CAMERA_TO_IMU, ImuParams, ImuSensorModel, simulate
 from common.skeleton import INDEX, JOINTS
 
 QUIET = dict(jitter_deg=0.0, drift_deg_per_min=0.0, walk_deg_per_sqrt_s=0.0)

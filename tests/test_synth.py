@@ -12,13 +12,13 @@ from common.body import BodyModel
 from common.bvh import bvh_fk, load_bvh
 from common.camera import Intrinsics
 from common.motion import SOURCES, load_motion
-from common.recording import RecordingReader, read_messages
 from common.sensors import IMU_BONE_INDEX, MOUNTS
-from common.sim_imu import W_CAMERA_TO_IMU, ImuParams
+from common.sim.imu_model import W_CAMERA_TO_IMU, ImuParams
+from common.sim.rig import RigSettings, SyntheticRig
+from common.sim.synthesis import synthesize
 from common.skeleton import JOINTS
-from common.synthetic import RigSettings, SyntheticRig
 from common.tracker.segmentation import Segmenter
-from services.synth import synthesize
+from common.wire.recording import RecordingReader, read_messages
 
 CLIP = "cmu_mb/05/05_02.bvh.gz"
 DAZ_CLIP = "cmu_daz/13/13_18.bvh.gz"

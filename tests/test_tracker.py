@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from common import config, quat, schema
-from common.recording import RecordingReader, read_messages
+from common import config, quat
 from common.sensors import MOUNTS
 from common.skeleton import EVAL_INDEX, INDEX
 from common.tracker.database import PoseDatabase
@@ -18,8 +17,10 @@ from common.tracker.imu_sync import ImuBuffer
 from common.tracker.metrics import joint_errors
 from common.tracker.orientation import RootOrientation
 from common.tracker.variants import NAMES as VARIANTS
+from common.wire import schema
+from common.wire.recording import RecordingReader, read_messages
 from services.eval import track_recording
-from services.synth import synthesize
+from common.sim.synthesis import synthesize
 
 DB_CLIPS = ["07_01", "07_02", "13_01", "13_07", "13_10", "14_04", "14_05", "06_01", "05_12", "10_01"]
 CLIP = "cmu_daz/13/13_09.bvh.gz"  # held out: drinking, frontal

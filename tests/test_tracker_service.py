@@ -12,15 +12,16 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from common import config, schema
+from common import config
 from common.motion import load_motion
-from common.recording import read_messages
 from common.tracker.clock import ClockOffset, ClockSettings, StreamClocks
 from common.tracker.database import PoseDatabase
 from common.tracker.metrics import joint_errors
+from common.wire import schema
+from common.wire.recording import read_messages
 from services import cli
 from common.config import DEFAULT_CLIP, resolve_bvh
-from services.synth import synthesize
+from common.sim.synthesis import synthesize
 from common.tracker.factory import tracker_factory
 from common.tracker.live import LiveSettings, LiveTracker
 from services.tracker import CalibrationRequests, load_actor
@@ -225,7 +226,7 @@ def test_info_counts_what_happened(tracked, messages):
     assert {"segment", "extrema", "lookup", "optimize"} <= set(info["stages_ms"])
     assert all(v["mean_ms"] > 0 and v["p95_ms"] >= 0 for v in info["stages_ms"].values())
     offsets = info["clock_offsets"]
-    # The recording's constant transport: depth 4 ms, IMU 2 ms (services/synth.py).
+    # The recording's constant transport: depth 4 ms, IMU 2 ms (common/sim/rig.py).
     assert offsets["fusepose/depth/kinect0"]["offset_ms"] == pytest.approx(4.0, abs=0.01)
     assert offsets["fusepose/imu/body0"]["offset_ms"] == pytest.approx(2.0, abs=0.01)
     assert info["state"] == poses[-1].state
@@ -367,7 +368,7 @@ def test_bad_options_exit_2_with_a_message(tmp_path, small_db, capsys, argv, mes
 # --- the demo's pieces ---------------------------------------------------------------------------
 
 def test_demo_console_matches_poses_with_truth_by_t(tracked):
-    from common.service import Delivery
+    from common.net.service import Delivery
     from services.demo import Console
     _, poses, truth = tracked
     last = poses[-30:]

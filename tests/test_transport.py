@@ -21,12 +21,12 @@ import pytest
 import zenoh
 
 from helpers import ScriptChild, imu_message, poll_until, publish_imu, receive_imu
-from common import schema
-from common.service import (LatencyWindow, RateMeter, Service, ServiceStopped, Timings,
-                            subscribe)
-from common.transport import (Keys, TransportError, add_zenoh_args, alive_services,
-                              config_from_args, describe_config, free_port, loopback_args,
-                              loopback_config, open_session, query_json)
+from common.net.service import (LatencyWindow, RateMeter, Service, ServiceStopped, Timings,
+                                subscribe)
+from common.net.transport import (Keys, TransportError, add_zenoh_args, alive_services,
+                                  config_from_args, describe_config, free_port, loopback_args,
+                                  loopback_config, open_session, query_json)
+from common.wire import schema
 
 HANG_BOUND_S = 5.0   # a bound on a hang, not a performance figure
 _prefixes = itertools.count()

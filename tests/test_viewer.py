@@ -17,9 +17,9 @@ from websockets.sync.client import connect
 
 from clients.viewer import frames
 from clients.viewer.server import Broadcaster, Counters
-from common import schema
+from common.net.transport import free_port
 from common.skeleton import JOINTS, PARENTS
-from common.transport import free_port
+from common.wire import schema
 from services import cli
 from stack import HANG_BOUND_S, TRACKER, wait_until
 

@@ -14,10 +14,11 @@ from pythonosc.osc_server import BlockingOSCUDPServer
 from scipy.spatial.transform import Rotation
 
 from clients import vmc
-from common import config, quat, schema
+from common import config, quat
+from common.config import resolve_bvh
 from common.motion import load_motion
 from common.skeleton import DOF_AXIS, DOF_NAMES, INDEX, JOINTS, PARENTS, fk_reference
-from common.config import resolve_bvh
+from common.wire import schema
 from stack import HANG_BOUND_S, TRACKER, wait_until
 
 S = np.diag([-1.0, 1.0, 1.0])

@@ -32,7 +32,8 @@ from collections import deque
 
 import numpy as np
 
-from common import schema, skeleton
+from common import skeleton
+from common.wire import schema
 
 DEPTH_MAX_SIZE = (160, 120)       # width, height a browser gets at most
 _HEADER_LEN = struct.Struct("<I")

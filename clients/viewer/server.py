@@ -34,10 +34,10 @@ from websockets.datastructures import Headers
 from websockets.http11 import Request, Response
 
 from clients.viewer import frames
-from common import schema
-from common.service import Inbox, Service, ServiceStopped, package_version
-from common.transport import (Keys, TransportError, add_zenoh_args, check_name,
-                              config_from_args)
+from common.net.service import Inbox, Service, ServiceStopped, package_version
+from common.net.transport import (Keys, TransportError, add_zenoh_args, check_name,
+                                  config_from_args)
+from common.wire import schema
 
 log = logging.getLogger(__name__)
 

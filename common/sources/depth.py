@@ -15,9 +15,9 @@ import time
 
 import numpy as np
 
-from common import schema
 from common.sources import (DeviceLost, Outgoing, Source, SourceError, SourceUnavailable,
                             Tally, Wait, optional_import)
+from common.wire import schema
 
 POLL_S = 0.2          # longest block on a device, so a stop is honoured quickly
 LOST_AFTER_S = 2.0    # no frame for this long: the camera is gone

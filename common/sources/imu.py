@@ -21,15 +21,15 @@ import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-from common import schema
 from common.sensors import IMU_NAMES
 from common.sources import (DeviceLost, Outgoing, Source, SourceError, SourceUnavailable,
                             Tally, Wait, optional_import)
 from common.sources import xsens
 from common.sources.textproto import LineDecoder
+from common.wire import schema
 
 SERIAL_POLL_S = 0.05   # longest block on a serial read: a stop is honoured quickly
-QUAT_TOLERANCE = 1e-2  # accepted |‖q‖ - 1| of a device quaternion (as common.schema)
+QUAT_TOLERANCE = 1e-2  # accepted |‖q‖ - 1| of a device quaternion (as common.wire.schema)
 _IDENTITY = (1.0, 0.0, 0.0, 0.0)
 _DEVICE_ID = re.compile(r"[0-9A-Fa-f]{8}")
 
@@ -378,7 +378,7 @@ class TextImu(_DeviceImu):
 # --- synthetic ------------------------------------------------------------------------
 
 class SyntheticImu(Source):
-    """The looping rig's IMU model (``common.sim_imu``), live at its own rate.
+    """The looping rig's IMU model (``common.sim.imu_model``), live at its own rate.
     Bundles are stamped by the model (its sample clock on the host time
     line); what the model produced before the source started is not sent."""
 

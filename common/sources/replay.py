@@ -18,7 +18,7 @@ the first key's records), and the ``seq`` values of each stream by n * (that
 stream's largest seq + 1), so time stamps and sequence numbers keep increasing
 and a receiver sees no gap in any stream at the seam.
 
-Records are validated (``common.schema``) before they are republished;
+Records are validated (``common.wire.schema``) before they are republished;
 invalid ones are skipped and counted.  Republished messages keep every field
 of the recording, unknown ones included, except the shifted times, the
 sequence number, the sensor name (``--sensor``) and the depth encoding
@@ -34,9 +34,9 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from common import schema
-from common.recording import RecordingError, RecordingReader
 from common.sources import Outgoing, Source, SourceError, SourceExhausted, Tally, Wait
+from common.wire import schema
+from common.wire.recording import RecordingError, RecordingReader
 
 KINDS = ("depth", "truth", "imu")
 _DECODERS = {"depth": schema.decode_depth, "truth": schema.decode_pose, "imu": schema.decode_imu}

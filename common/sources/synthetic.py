@@ -22,9 +22,9 @@ from common.body import BodyError, BodyModel
 from common.bvh import BvhError
 from common.motion import MotionError, load_motion
 from common.sensors import SensorModelError
-from common.sim_imu import ImuParams
+from common.sim.imu_model import ImuParams
+from common.sim.rig import RigSettings, SyntheticRig
 from common.sources import SourceError
-from common.synthetic import RigSettings, SyntheticRig
 
 
 class LoopingRig(SyntheticRig):

@@ -28,12 +28,12 @@ from typing import Callable
 
 import numpy as np
 
-from common import schema
 from common.camera import Intrinsics, kinect_v1
-from common.service import LatencyWindow, RateMeter
+from common.net.service import LatencyWindow, RateMeter
 from common.tracker.clock import StreamClocks
 from common.tracker.pipeline import Tracker, TrackResult
 from common.tracker.session import TrackingSession
+from common.wire import schema
 
 log = logging.getLogger("fusepose.tracker")
 

@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import time
 
-from common import schema
 from common.skeleton import JOINTS, PARENTS
 from common.tracker.imu_sync import ImuBuffer
 from common.tracker.pipeline import Tracker, TrackResult
+from common.wire import schema
 
 
 class TrackingSession:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from common import config
 from common.motion import load_motion
-from common.synthetic import RigSettings, SyntheticRig
+from common.sim.rig import RigSettings, SyntheticRig
 from common.tracker.factory import TrackerFactory
 from common.tracker.session import TrackingSession
 

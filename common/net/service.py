@@ -38,9 +38,9 @@ from typing import Any, Callable
 import numpy as np
 import zenoh
 
-from common import schema
-from common.transport import (DEFAULT_PREFIX, Keys, TransportError, check_name,
-                              describe_config, open_session, session_mode)
+from common.net.transport import (DEFAULT_PREFIX, Keys, TransportError, check_name,
+                                  describe_config, open_session, session_mode)
+from common.wire import schema
 
 log = logging.getLogger(__name__)
 

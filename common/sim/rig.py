@@ -11,15 +11,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common import quat, schema
+from common import quat
 from common.body import BodyModel, FittedBody
 from common.camera import Intrinsics, kinect_v1
 from common.motion import Motion
-from common.placement import Placement, place_clip
 from common.render import new_result, render_into
-from common.sim_depth import DEPTH_SCALE, DepthSensorModel, KinectParams, Scene
-from common.sim_imu import ImuParams, ImuSensorModel
+from common.sim.depth_model import DEPTH_SCALE, DepthSensorModel, KinectParams, Scene
+from common.sim.imu_model import ImuParams, ImuSensorModel
+from common.sim.placement import Placement, place_clip
 from common.skeleton import JOINTS, PARENTS
+from common.wire import schema
 
 # What a receiving process would see: capture -> arrival on the tracker host.
 DEPTH_TRANSPORT_S = 0.004

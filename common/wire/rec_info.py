@@ -11,8 +11,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from common import schema
-from common.recording import RecordingReader
+from common.wire import schema
+from common.wire.recording import RecordingReader
 
 # A seq this far below the highest seen is a sender that started again (a
 # restarted gateway counts from 0), not a late sample; also how many missing

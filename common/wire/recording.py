@@ -25,7 +25,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from common import schema
+from common.wire import schema
 
 FORMAT = "fusepose-recording"
 VERSION = 1

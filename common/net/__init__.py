@@ -1,0 +1,1 @@
+"""The network frame: zenoh configuration and key space, and the service frame every process runs in."""
