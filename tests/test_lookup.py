@@ -171,3 +171,36 @@ def test_optical_hit_on_a_simulated_depth_frame_is_near_the_truth(adb, body, hel
     hit, best, typical = np.mean(errors, axis=0)
     # Near the best the database holds, far better than a typical database pose.
     assert hit < best + 0.02 and hit < 0.7 * typical, errors
+
+
+def test_lookup_stage_learns_eps_bar_on_the_full_graph_only_then_chooses_by_eq8(adb):
+    """The stage's decision on a database pose's own features: both hits agree, so ε̄
+    learns from every frame on the full-resolution graph (not from a coarser grid's,
+    whose distances are shorter), and once ready Eq. 8 picks the optical hit."""
+    from types import SimpleNamespace
+    from common.tracker.variants import variant
+    _, rot = fk(adb.skeleton, *params_to_local(adb.params))
+    i = 7
+    readings = virtual_sensors(rot)[i]
+    centroid, heading = np.array([0.0, 0.0, 2.7]), 0.4
+    tips = centroid + quat.rotate(heading_quat(heading), adb.optical[i].reshape(5, 3))
+    eps = np.array([0.9, 0.8, 0.8, 0.7, 0.6])
+    stage = lk.LookupStage(adb, variant("hdb"))
+    coarse = SimpleNamespace(points=tips, eps=eps * 0.96, step=2)
+    fine = SimpleNamespace(points=tips, eps=eps, step=1)
+    for _ in range(lk.EPS_BAR_FRAMES):
+        got = stage(coarse, centroid, heading, readings)
+        assert got.kind == "inertial" and got.eps is None    # ε̄ still learning
+    assert stage.eps_bar.count == 0
+    for _ in range(lk.EPS_BAR_FRAMES):
+        stage(fine, centroid, heading, readings)
+    np.testing.assert_allclose(stage.eps_bar.value, eps)
+    got = stage(fine, centroid, heading, readings)
+    assert got.kind == "optical" and got.eps == pytest.approx(0.0) and got.delta < 1e-6
+    assert got.chosen is got.optical and got.optical.index == got.inertial.index == i
+    # The variant's record decides which lookups run: idb looks up optically only
+    # while there is no inertial hit, odb never inertially.
+    idb = lk.LookupStage(adb, variant("idb"))(fine, centroid, heading, readings)
+    assert idb.optical is None and idb.kind == "inertial"
+    odb = lk.LookupStage(adb, variant("odb"))(fine, centroid, heading, readings)
+    assert odb.inertial is None and odb.kind == "optical"

@@ -242,7 +242,10 @@ class LookupStage:
             return LookupResult(hit_o, None, "optical" if hit_o is not None else "none")
         if hit_o is None:
             return LookupResult(None, hit_i, "inertial")
-        self.eps_bar.offer(ext.eps, hits_agree(self.adb, hit_o, hit_i))
+        # ε̄ learns only from frames on the full-resolution graph: a coarser grid's
+        # geodesic distances are a few per cent shorter (it skips the noise's zig-zag),
+        # and ε(t) compares every later frame with ε̄.
+        self.eps_bar.offer(ext.eps, ext.step == 1 and hits_agree(self.adb, hit_o, hit_i))
         if not self.eps_bar.ready:
             return LookupResult(hit_o, hit_i, "inertial")
         eps = epsilon(ext.eps, self.eps_bar.value)
