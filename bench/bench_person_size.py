@@ -34,6 +34,8 @@ from common.sim.depth_model import DEPTH_SCALE, DepthSensorModel, KinectParams
 from common.tracker.geodesic import PIXEL_BUDGET, extrema_from_depth, geodesic_extrema
 from common.tracker.segmentation import Segmenter, segment_rendered
 
+from bench_geodesic import timed   # bench/ is on the path when run as a script
+
 DISTANCES = (4.0, 3.5, 3.0, 2.5, 2.2, 2.0, 1.8, 1.6, 1.4, 1.2, 1.0, 0.9, 0.8, 0.7, 0.6)
 SCENES = 6   # views per distance
 REPEATS = 10  # timings per view and variant
@@ -62,15 +64,6 @@ def alternated(before, after, n: int) -> tuple[np.ndarray, np.ndarray]:
             (before if k == 0 else after)(i)
             (a if k == 0 else b)[i] = (time.perf_counter() - t) * 1e3
     return a, b
-
-
-def timed(fn, n: int) -> np.ndarray:
-    ms = np.empty(n)
-    for i in range(n):
-        t = time.perf_counter()
-        fn(i)
-        ms[i] = (time.perf_counter() - t) * 1e3
-    return ms
 
 
 def stats(ms: np.ndarray) -> str:
