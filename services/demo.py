@@ -271,7 +271,7 @@ def live(args: argparse.Namespace) -> int:
     return status if not bad else max(status, 1)
 
 
-class SetupFailed(RuntimeError):
+class StackFailed(RuntimeError):
     """A child died, or the stack did not come up within its bound."""
 
 
@@ -283,17 +283,17 @@ def _watch(svc: Service, children: Children, seconds: float, began: float) -> in
         ready = _wait_ready(svc, children, began)
         print(_setup_line(ready, time.monotonic() - began))
         _wait_tracking(svc, children, poses, began)
-    except SetupFailed as exc:
+        truths.drain()
+        return _measure(svc, children, poses, truths, seconds)
+    except StackFailed as exc:
         print(f"fusepose demo: {exc}", file=sys.stderr)
         return 1
-    truths.drain()
-    return _measure(svc, children, poses, truths, seconds)
 
 
 def _check_children(children: Children) -> None:
     dead = children.failed()
     if dead is not None:
-        raise SetupFailed(f"the {dead} process exited; its log ends with:\n"
+        raise StackFailed(f"the {dead} process exited; its log ends with:\n"
                           f"{children.log_tail(dead)}")
 
 
@@ -312,7 +312,7 @@ def _wait_ready(svc: Service, children: Children, began: float) -> dict:
             shown = step
             print(f"{waited:6.1f} s  waiting for the tracker: {step}", flush=True)
         if waited > READY_BOUND_S:
-            raise SetupFailed(f"the tracker was not ready within {READY_BOUND_S:.0f} s")
+            raise StackFailed(f"the tracker was not ready within {READY_BOUND_S:.0f} s")
     raise ServiceStopped("interrupted")
 
 
@@ -328,7 +328,7 @@ def _wait_tracking(svc: Service, children: Children, poses, began: float) -> Non
             return
         if time.monotonic() - since > TRACKING_BOUND_S:
             states = Counter(d.msg.state for d in got)
-            raise SetupFailed(f"no tracking pose within {TRACKING_BOUND_S:.0f} s of the "
+            raise StackFailed(f"no tracking pose within {TRACKING_BOUND_S:.0f} s of the "
                               f"tracker being ready (last second: {dict(states) or 'no poses'})")
     raise ServiceStopped("interrupted")
 
@@ -348,11 +348,7 @@ def _measure(svc: Service, children: Children, poses, truths, seconds: float) ->
     while svc.sleep(max(0.0, tick + 1.0 - time.monotonic())):
         now = time.monotonic()
         span, tick = now - tick, now
-        dead = children.failed()
-        if dead is not None:
-            print(f"fusepose demo: the {dead} process exited; its log ends with:\n"
-                  f"{children.log_tail(dead)}", file=sys.stderr)
-            return 1
+        _check_children(children)
         print(console.line(now - first, poses.drain(), truths.drain(), span), flush=True)
         if seconds > 0 and now - first >= seconds:
             break
