@@ -17,19 +17,21 @@ from __future__ import annotations
 import hashlib
 import os
 import zipfile
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from common import quat
-from common.body_mesh import MAX_INFLUENCES, PARTS, SOURCES, TRACKER_VERTICES, build
+from common.body_mesh import MAX_INFLUENCES, PARTS, SOURCES, TRACKER_VERTICES, build, shaped_render
+from common.body_shape import AVERAGE, TARGET_DIR, BodyShape, shape_offsets, shape_targets
 from common.config import DataError, cache_dir, data_dir
 from common.kernels.skinning import lbs, skinning_matrices
 from common.skeleton import INDEX, JOINTS, PARENTS, Skeleton
 from common.skeleton import fk as forward_kinematics
 
-__all__ = ["PARTS", "MESHES", "BodyError", "BodyModel", "FittedBody", "load_arrays"]
+__all__ = ["PARTS", "MESHES", "BodyError", "BodyModel", "FittedBody", "load_arrays",
+           "load_shaped_render"]
 
 MESHES: tuple[str, ...] = ("render", "tracker")
 CACHE_VERSION = "body-1"
@@ -69,34 +71,50 @@ _MAIN_CHILD = np.array([INDEX[_MAIN_CHILD_NAME[n]] if n in _MAIN_CHILD_NAME
 
 # ------------------------------------------------------------ cache
 
-def _cache_path(body_dir: Path, cache: Path) -> Path:
+def _cache_path(body_dir: Path, cache: Path, prefix: str, sources, key: list[str]) -> Path:
     """Cache file named by a hash of the version, settings and the sources' sizes/mtimes."""
-    key = [CACHE_VERSION, str(MAX_INFLUENCES), str(TRACKER_VERTICES)]
-    for name in SOURCES:
+    key = [CACHE_VERSION, *key]
+    for name in sources:
         path = body_dir / name
         try:
             st = path.stat()
         except OSError as exc:
             raise DataError(f"body data file missing: {path}") from exc
         key.append(f"{name}:{st.st_size}:{st.st_mtime_ns}")
-    return cache / f"body-{hashlib.sha1('|'.join(key).encode()).hexdigest()[:16]}.npz"
+    return cache / f"{prefix}-{hashlib.sha1('|'.join(key).encode()).hexdigest()[:16]}.npz"
 
 
-def load_arrays(data: Path | None = None, cache: Path | None = None) -> dict[str, np.ndarray]:
-    """Derived arrays of both meshes, from the cache or built (and cached) on first use."""
-    body_dir = Path(data or data_dir()) / "body"
-    path = _cache_path(body_dir, Path(cache or cache_dir()))
+def _cached(path: Path, make) -> dict[str, np.ndarray]:
+    """The arrays in ``path``, or ``make()``'s, written there atomically."""
     if path.exists():
         try:
             with np.load(path) as npz:
                 return {k: npz[k] for k in npz.files}
         except (OSError, ValueError, zipfile.BadZipFile):
             pass  # unreadable (e.g. another numpy): rebuild it
-    arrays = build(body_dir)
+    arrays = make()
     tmp = path.with_suffix(f".tmp{os.getpid()}.npz")
     np.savez(tmp, **arrays)
     os.replace(tmp, path)
     return arrays
+
+
+def load_arrays(data: Path | None = None, cache: Path | None = None) -> dict[str, np.ndarray]:
+    """Derived arrays of both meshes, from the cache or built (and cached) on first use."""
+    body_dir = Path(data or data_dir()) / "body"
+    path = _cache_path(body_dir, Path(cache or cache_dir()), "body", SOURCES,
+                       [str(MAX_INFLUENCES), str(TRACKER_VERTICES)])
+    return _cached(path, lambda: build(body_dir))
+
+
+def load_shaped_render(shape: BodyShape, data: Path | None = None,
+                       cache: Path | None = None) -> dict[str, np.ndarray]:
+    """Render-mesh vertices and joints of a body shape, cached by shape (body_shape.py)."""
+    body_dir = Path(data or data_dir()) / "body"
+    sources = (*SOURCES, f"{TARGET_DIR}/macro.json", *shape_targets(body_dir, shape))
+    path = _cache_path(body_dir, Path(cache or cache_dir()), "body-shape", sources,
+                       [repr(astuple(shape))])
+    return _cached(path, lambda: shaped_render(body_dir, shape_offsets(body_dir, shape)))
 
 
 # ------------------------------------------------------------ bind pose
@@ -153,17 +171,28 @@ class BodyModel:
     w_val: np.ndarray   # (V, K) float64, rows sum to 1
     joints: np.ndarray  # (J, 3) joint positions on the mesh
     part_of: np.ndarray  # (V,) int8 index into PARTS (by dominant joint)
+    shape: BodyShape = AVERAGE
 
     @classmethod
     def load(cls, mesh: str = "tracker", data: Path | None = None,
-             cache: Path | None = None) -> "BodyModel":
-        """The "render" or "tracker" mesh; ``data``/``cache`` default to common.config."""
+             cache: Path | None = None, shape: BodyShape = AVERAGE) -> "BodyModel":
+        """The "render" or "tracker" mesh; ``data``/``cache`` default to common.config.
+
+        ``shape`` (render mesh only: the tracker's mesh is the average body)
+        moves the vertices and joints; triangles, weights and parts stay.
+        """
         if mesh not in MESHES:
             raise BodyError(f"unknown body mesh {mesh!r}, expected one of {MESHES}")
+        if mesh != "render" and shape != AVERAGE:
+            raise BodyError(f"only the render mesh takes a body shape, not {mesh!r}")
         a = load_arrays(data, cache)
-        return cls(name=mesh, verts=a[f"{mesh}_verts"], tris=a[f"{mesh}_tris"],
-                   w_idx=a[f"{mesh}_w_idx"], w_val=a[f"{mesh}_w_val"], joints=a["joints"],
-                   part_of=a[f"{mesh}_part"])
+        verts, joints = a[f"{mesh}_verts"], a["joints"]
+        if shape != AVERAGE:
+            shaped = load_shaped_render(shape, data, cache)
+            verts, joints = shaped["render_verts"], shaped["joints"]
+        return cls(name=mesh, verts=verts, tris=a[f"{mesh}_tris"], w_idx=a[f"{mesh}_w_idx"],
+                   w_val=a[f"{mesh}_w_val"], joints=joints, part_of=a[f"{mesh}_part"],
+                   shape=shape)
 
     @property
     def parts(self) -> dict[str, np.ndarray]:

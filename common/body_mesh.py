@@ -333,15 +333,39 @@ def _weld_border(border_p: np.ndarray, border_index: np.ndarray, new_p: np.ndarr
 
 # ------------------------------------------------------------ both meshes
 
+def _read_base(body_dir: Path):
+    """legacy_default.obj (metres) with its faces, and base.obj in its own decimetres."""
+    legacy, faces = _read_obj(body_dir / "legacy_default.obj")
+    base_dm, _ = _read_obj(body_dir / "base.obj")
+    if legacy.shape != (_BASE_VERTICES, 3) or base_dm.shape != legacy.shape:
+        raise DataError("legacy_default.obj/base.obj do not have the MakeHuman base vertex list")
+    if np.abs(base_dm * _DECIMETRE - legacy).max() > 1e-6:
+        raise DataError("base.obj (decimetres) and legacy_default.obj (metres) disagree")
+    return legacy, faces, base_dm
+
+
+def shaped_render(body_dir: Path, offsets_dm: np.ndarray) -> dict[str, np.ndarray]:
+    """Render-mesh vertices and joints of the base mesh moved by per-vertex offsets
+    (base.obj order, decimetres: a body shape's targets), derived as build() derives them.
+
+    Triangles, weights and parts stay the average body's: a shape moves vertices,
+    and the axes are measured on the average body (a shape must not turn them).
+    With zero offsets the result equals build()'s exactly.
+    """
+    legacy, faces, base_dm = _read_base(body_dir)
+    groups = _read_json(body_dir / "basemesh_vertex_groups.json")
+    axes = _measured_axes(base_dm * _DECIMETRE, groups)
+    used = np.unique(np.concatenate(faces))  # the render vertices, as build() keeps them
+    verts = (legacy + _DECIMETRE * offsets_dm)[used] @ axes.T
+    joints = _rig_joints((base_dm + offsets_dm) * _DECIMETRE,
+                         _read_json(body_dir / "rig.cmu_mb.json"), groups) @ axes.T
+    return {"render_verts": verts, "joints": joints}
+
+
 def build(body_dir: Path) -> dict[str, np.ndarray]:
     """Derive both meshes from the source files (seconds; the result is cached)."""
-    legacy, faces = _read_obj(body_dir / "legacy_default.obj")
-    base, _ = _read_obj(body_dir / "base.obj")
+    legacy, faces, base = _read_base(body_dir)
     base = base * _DECIMETRE
-    if legacy.shape != (_BASE_VERTICES, 3) or base.shape != legacy.shape:
-        raise DataError("legacy_default.obj/base.obj do not have the MakeHuman base vertex list")
-    if np.abs(base - legacy).max() > 1e-6:
-        raise DataError("base.obj (decimetres) and legacy_default.obj (metres) disagree")
     groups = _read_json(body_dir / "basemesh_vertex_groups.json")
     axes = _measured_axes(base, groups)
     joints = _rig_joints(base, _read_json(body_dir / "rig.cmu_mb.json"), groups) @ axes.T

@@ -39,6 +39,10 @@ def _build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=None, help="length (default: whole clip)")
     p.add_argument("--fps", type=float, default=30.0, help="depth frame rate")
     p.add_argument("--preview", metavar="DIR", help="write a few PNG frames into DIR")
+    p.add_argument("--body", default="average", metavar="PRESET|k=v,...",
+                   help="actor body shape: average (default), slim, heavy, muscular, female, "
+                        "male, or MakeHuman macro values gender, age, muscle, weight, "
+                        "proportions (0-1; age 0.5-1), e.g. heavy,gender=1")
     _add_data(p)
 
     p = sub.add_parser("info", help="streams, rates, duration and gaps of a recording")

@@ -150,6 +150,7 @@ class SyntheticRig:
             "noise": {"depth": self.depth_model.to_meta(),
                       "imu": imu.params.to_meta(), "imu_realised": imu.realised_meta()},
             "actor": self.motion.skeleton.to_meta(),
+            "body_shape": self.body.model.shape.to_meta(),
             "placement": {"frames_in_view": self.placement.frames_in_view,
                           "frames_checked": self.placement.frames_total,
                           "checked_fps": PLACEMENT_FPS},

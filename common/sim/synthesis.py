@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from common.body import BodyModel
+from common.body_shape import AVERAGE, BodyShape
 from common.bvh import BvhError
 from common.motion import MotionError, load_motion
 from common.preview import save_depth_preview
@@ -60,7 +61,7 @@ def _bvh_label(path: Path, data: Path) -> str:
 
 def synthesize(bvh: Path, output: Path, *, data: Path, seed: int = 0,
                start: float | None = None, seconds: float | None = None,
-               fps: float = 30.0, preview: Path | None = None,
+               fps: float = 30.0, preview: Path | None = None, shape: BodyShape = AVERAGE,
                show_progress: bool | None = None) -> SynthReport:
     try:
         motion = load_motion(bvh)
@@ -73,8 +74,9 @@ def synthesize(bvh: Path, output: Path, *, data: Path, seed: int = 0,
                          f"[{first:.3f}, {last:.3f}] s")
     end = last if seconds is None else min(last, start + float(seconds))
     frames = int(math.floor((end - start) * fps + 1e-9)) + 1
-    rig = SyntheticRig(motion, BodyModel.load("render", data=data), seed=seed, bvh_start=start,
-                       bvh_end=end, t0=math.floor(time.time()), settings=RigSettings(fps=fps))
+    rig = SyntheticRig(motion, BodyModel.load("render", data=data, shape=shape), seed=seed,
+                       bvh_start=start, bvh_end=end, t0=math.floor(time.time()),
+                       settings=RigSettings(fps=fps))
     meta = {"bvh": _bvh_label(bvh, data), **rig.meta(), "frames": frames,
             "source": "fusepose synth"}
     depth_key = f"fusepose/depth/{rig.settings.depth_sensor}"
@@ -99,7 +101,8 @@ def synthesize(bvh: Path, output: Path, *, data: Path, seed: int = 0,
             if preview is not None and k in shown:
                 save_depth_preview(preview / f"frame_{k:05d}.png", depth.metres(), rig.intr,
                                    truth.position, truth.parents,
-                                   f"{meta['bvh']}  frame {k}  t={start + k / fps:.2f} s  "
+                                   f"{meta['bvh']}  body {shape.label()}  frame {k}  "
+                                   f"t={start + k / fps:.2f} s  "
                                    f"in_view {truth.in_view:.2f}")
             bar.update()
     wall = time.perf_counter() - began
