@@ -62,8 +62,8 @@ class OracleLookup(lookup.LookupStage):
         self.truth: schema.PoseMessage | None = None
         self._tree = pose_tree(relative_joints(adb))
 
-    def __call__(self, ext, centroid, heading, imu_quats=None) -> lookup.LookupResult:
-        found = super().__call__(ext, centroid, heading, imu_quats)
+    def __call__(self, ext, centroid, heading, imu_quats=None, ok=None) -> lookup.LookupResult:
+        found = super().__call__(ext, centroid, heading, imu_quats, ok)
         if self.truth is None or found.inertial is None:  # before t0: as the tracker does
             return found
         _, index = self._tree.query(normalised_truth(self.truth).reshape(-1))

@@ -7,6 +7,7 @@ for scoring and never reach the tracker.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from common import config
+from common.sensors import IMU_NAMES
 from common.skeleton import EVAL_JOINTS, Skeleton
 from common.tracker.database import DatabaseError, PoseDatabase
 from common.tracker.factory import TrackerBuildError, TrackerFactory, tracker_factory
@@ -39,6 +41,10 @@ def add_parser(sub) -> None:
                         "REC gets the input's name appended)")
     p.add_argument("--plots", metavar="DIR", help="error-over-time PNG per sequence")
     p.add_argument("--db", help="pose database (default: built and cached when missing)")
+    p.add_argument("--drop-sensor", metavar="NAME", action="append", default=[],
+                   choices=IMU_NAMES, help="track as if this IMU were silent for the whole "
+                                           "recording (its readings reported failed, as the "
+                                           "gateway's --drop-sensor does); repeatable")
     p.add_argument("--data", help="data folder (default: $FUSEPOSE_DATA or ../shared/data)")
 
 
@@ -70,8 +76,14 @@ def warm_up(reader: RecordingReader, make: TrackerFactory) -> None:
             session.on_imu(msg)
 
 
+def silenced(bundle: schema.ImuBundle, drop: frozenset[str]) -> schema.ImuBundle:
+    """The bundle with the IMUs ``drop`` reported failed."""
+    return dataclasses.replace(bundle, quat=bundle.quat.copy(),
+                               ok=bundle.ok & ~np.isin(bundle.names, list(drop)))
+
+
 def track_recording(path: Path, db: PoseDatabase, variant: str, data: Path,
-                    poses_out: Path | None = None) -> dict:
+                    poses_out: Path | None = None, drop: frozenset[str] = frozenset()) -> dict:
     reader = RecordingReader(path)
     if "actor" not in reader.meta:
         raise RecordingError(f"{path}: its meta has no actor skeleton (DESIGN §6), "
@@ -97,7 +109,7 @@ def track_recording(path: Path, db: PoseDatabase, variant: str, data: Path,
                 continue
             if isinstance(msg, schema.ImuBundle):
                 if session is not None:
-                    session.on_imu(msg)
+                    session.on_imu(silenced(msg, drop) if drop else msg)
             elif isinstance(msg, schema.DepthFrame):
                 if session is None:
                     session = TrackingSession(make(msg.intrinsics()), source=source,
@@ -138,6 +150,8 @@ def _score(path, variant, tracked, truth, pipeline_s, counters) -> dict:
             **seq.summary(), "frames_total": n,
             "lookup_share": {k: v / len(pairs) for k, v in sorted(lookups.items())},
             "states": dict(sorted(states.items())),
+            # frames whose tracking used the IMUs (t0 aligned and readings there)
+            "imu_share": float(np.mean([r.trace.aligned for _, r, _ in pairs])),
             "fps": n / pipeline_s if pipeline_s > 0 else 0.0,
             "stage_ms": {k: float(np.mean(v)) for k, v in stages.items()},
             "rejected": counters.snapshot()["rejected"], "_errors": seq}
@@ -181,7 +195,7 @@ def main(args: argparse.Namespace) -> int:
     for rec in map(Path, args.recordings):
         out = _poses_path(args.poses_out, rec, many) if args.poses_out else None
         try:
-            r = track_recording(rec, db, args.variant, data, out)
+            r = track_recording(rec, db, args.variant, data, out, frozenset(args.drop_sensor))
         except RecordingError as exc:  # its message names the file already
             print(f"fusepose eval: {exc}", file=sys.stderr)
             return 2
@@ -196,7 +210,7 @@ def main(args: argparse.Namespace) -> int:
         if args.plots:
             Path(args.plots).mkdir(parents=True, exist_ok=True)
             plot_errors(r, Path(args.plots) / f"{r['sequence']}-{args.variant}.png")
-    summary = _summary(results, args.variant)
+    summary = {**_summary(results, args.variant), "dropped_sensors": sorted(args.drop_sensor)}
     print(f"{'mean':<24} {args.variant:<6} {summary['mean_mm']:7.1f} mm  {summary['fps']:.1f} frames/s")
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=1))

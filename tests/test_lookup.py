@@ -204,3 +204,25 @@ def test_lookup_stage_learns_eps_bar_on_the_full_graph_only_then_chooses_by_eq8(
     assert idb.optical is None and idb.kind == "inertial"
     odb = lk.LookupStage(adb, variant("odb"))(fine, centroid, heading, readings)
     assert odb.inertial is None and odb.kind == "optical"
+
+
+def test_inertial_lookup_and_delta_without_one_sensor(adb):
+    """A missing sensor's reading (here: garbage in its place) is left out of the
+    inertial lookup and of Eq. 7; the others still find the pose."""
+    rng = np.random.default_rng(4)
+    _, rot = fk(adb.skeleton, *params_to_local(adb.params))
+    readings = virtual_sensors(rot)
+    for i in rng.choice(len(adb), 3, replace=False):
+        for k in range(1, 6):            # each of the five besides the root
+            bad = readings[i].copy()
+            bad[k] = random_quats(rng, 1)[0]
+            ok = np.ones(6, bool)
+            ok[k] = False
+            hit = lk.inertial_lookup(adb, bad, ok)
+            kept = [c for c in range(15) if c // 3 != k - 1]   # the other sensors' columns
+            assert hit.distance < 1e-9
+            np.testing.assert_allclose(adb.inertial[hit.index, kept], adb.inertial[i, kept],
+                                       atol=1e-9)
+            assert lk.delta(adb, i, bad, ok) < 1e-6 < lk.delta(adb, i, bad)
+    with pytest.raises(lk.QueryError, match="besides the root"):
+        lk.inertial_lookup(adb, readings[0], [True, False, False, False, False, False])

@@ -76,6 +76,30 @@ def test_alignment_averages_noisy_t0_poses():
     assert np.degrees(2 * quat.angle_between(o.alignment, a_true)) < 3.0
 
 
+@pytest.mark.parametrize("sensor", ["head", "lleg", "rarm"])
+def test_t0_from_another_sensor_when_the_root_is_silent(sensor):
+    """The alignment from a bone's tracked rotation and its sensor's reading equals the
+    one the root gives; root_reading then inverts hips_rotation."""
+    from common.sensors import IMU_NAMES
+    k = IMU_NAMES.index(sensor)
+    heading = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), 0.7)
+    w = quat.from_axis_angle(np.array([1.0, 0.0, 0.0]), np.pi / 2)
+    a_true = quat.conj(quat.mul(heading, w))
+    bones, hips = _random_quats(10, 7), _random_quats(10, 8)
+    q_s = quat.mul(quat.conj(a_true), quat.mul(bones, MOUNTS[k]))
+    for up in (np.array([0.0, 1.0, 0.0]), None):
+        o = RootOrientation(frames=10)
+        for bone, q, h in zip(bones, q_s, hips):
+            o.offer(bone, q, up, sensor, h)
+        assert quat.angle_between(o.alignment, a_true) < 1e-6
+        assert quat.angle_between(o.hips_rotation(o.root_reading(hips[3])), hips[3]) < 1e-6
+    # The sensor changed half-way: the frames of the first do not count.
+    o = RootOrientation(frames=3)
+    assert not o.offer(bones[0], q_s[0], None, "root") and not o.offer(bones[1], q_s[1], None,
+                                                                      sensor, hips[1])
+    assert not o.calibrated
+
+
 def test_front_direction_follows_the_root_sensor():
     o = RootOrientation(frames=1)
     hips0 = quat.from_axis_angle(np.array([0.0, 1.0, 0.0]), np.pi)  # facing the camera

@@ -233,6 +233,32 @@ def test_info_counts_what_happened(tracked, messages):
     assert info["process"]["rss_mb"] > 0
 
 
+@pytest.mark.parametrize("silent", ["root", "rleg"])
+def test_a_silent_sensor_keeps_tracking_and_is_named(make_tracker, messages, tracked, silent):
+    """One IMU reported failed in every bundle (as the gateway's --drop-sensor does):
+    t0 aligns on the others, the frames are tracked with them (state "tracking", the
+    inertial lookup in use, never depth-only after t0), and poses and info name it."""
+    from common.sensors import IMU_NAMES
+    from services.eval import silenced
+    _, full, _ = tracked
+    quiet = [(k, r, silenced(m, frozenset([silent])) if isinstance(m, schema.ImuBundle) else m)
+             for k, r, m in messages]
+    live = LiveTracker("trk", make_tracker)
+    poses, truth = feed(live, quiet)
+    after_t0 = poses[next(i for i, p in enumerate(poses) if p.state == "tracking"):]
+    assert {p.state for p in after_t0} == {"tracking"}
+    assert Counter(p.lookup for p in after_t0)["inertial"] > 0
+    assert Counter(p.state for p in poses)["tracking"] >= 0.7 * len(poses)
+    # Before the first IMU bundle arrives a frame has no reading at all.
+    missing = Counter(p.imu_missing for p in poses)
+    assert set(missing) <= {(silent,), IMU_NAMES} and missing[(silent,)] >= 0.9 * len(poses)
+    assert poses[-1].imu_missing == (silent,)
+    assert schema.decode_pose(schema.encode(poses[-1])).imu_missing == (silent,)
+    assert live.info()["imu_missing"] == [silent]
+    # Its error stays near the full set's (measured 36.1 mm with all six).
+    assert np.median(errors_mm(poses, truth)) < 1.3 * np.median(errors_mm(full, truth)) + 5.0
+
+
 def test_an_imu_host_clock_ahead_is_mapped_back_before_pairing(make_tracker, messages, tracked):
     _, reference, _ = tracked
     shifted, _ = feed(LiveTracker("trk", make_tracker), messages, imu_shift=IMU_SHIFT_S)

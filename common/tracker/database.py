@@ -301,9 +301,20 @@ class ActorDatabase:
     clip: np.ndarray
     frame: np.ndarray
     clip_names: tuple[str, ...]
+    # kd-trees over some of the inertial feature's columns (a sensor missing), made on
+    # first use: columns -> tree
+    _partial_trees: dict = field(default_factory=dict, repr=False)
 
     def __len__(self) -> int:
         return len(self.params)
+
+    def inertial_tree_of(self, columns: tuple[int, ...]) -> cKDTree:
+        """The inertial kd-tree over ``columns`` of the feature only (about 30 ms to
+        make for 48k poses, once per set of sensors)."""
+        tree = self._partial_trees.get(columns)
+        if tree is None:
+            tree = self._partial_trees[columns] = cKDTree(self.inertial[:, list(columns)])
+        return tree
 
     def source(self, index: int) -> tuple[str, int]:
         """(clip name, BVH frame) a pose came from."""

@@ -45,7 +45,8 @@ ZBUFFER_CELL_M = 0.05
 ZBUFFER_TOL_M = 0.06
 ZBUFFER_HALF_CELLS = 40
 
-_SENSOR_ROWS = np.array([IMU_NAMES.index(s) for s in INERTIAL_SENSORS])
+# Rows of INERTIAL_SENSORS in a bundle of six readings (IMU_NAMES order).
+SENSOR_ROWS = np.array([IMU_NAMES.index(s) for s in INERTIAL_SENSORS])
 _ROOT_ROW = IMU_NAMES.index("root")
 # Mesh joints whose vertices may carry each tip, and the joint the tip is farthest from.
 _TIP_JOINTS = {"Head": (("Head",), "Neck1"),
@@ -94,12 +95,12 @@ def normalised_sensors(readings: np.ndarray) -> np.ndarray:
     """q̂_b = q_root⁻¹ ∘ q_b (…, 5, 4) for INERTIAL_SENSORS, from six readings (…, 6, 4)."""
     q = _check_readings(readings)
     root = q[..., _ROOT_ROW:_ROOT_ROW + 1, :]
-    return quat.mul(quat.conj(root), q[..., _SENSOR_ROWS, :])
+    return quat.mul(quat.conj(root), q[..., SENSOR_ROWS, :])
 
 
 def bone_directions(sensors_hat: np.ndarray) -> np.ndarray:
     """Stacked d̂_b = q̂_b[d_b] (…, 15) from normalised orientations (…, 5, 4)."""
-    d = quat.rotate(sensors_hat, BONE_AXIS[_SENSOR_ROWS])
+    d = quat.rotate(sensors_hat, BONE_AXIS[SENSOR_ROWS])
     return d.reshape(d.shape[:-2] + (FEATURE_DIM,))
 
 

@@ -148,6 +148,7 @@ class LiveFigures:
     def __init__(self):
         self._lock = threading.Lock()
         self.state = "lost"
+        self.imu_missing: tuple[str, ...] = ()
         self.counts: Counter = Counter()
         self.states: Counter = Counter()
         self.lookups: Counter = Counter()
@@ -172,7 +173,9 @@ class LiveFigures:
         with self._lock:
             if msg.state != self.state:
                 log.info("state %s -> %s", self.state, msg.state)
-            self.state = msg.state
+            if msg.imu_missing != self.imu_missing:
+                log.info("IMUs missing: %s", ", ".join(msg.imu_missing) or "none")
+            self.state, self.imu_missing = msg.state, msg.imu_missing
             self.states[msg.state] += 1
             self.lookups[msg.lookup] += 1
             self.counts["poses"] += 1
@@ -187,9 +190,10 @@ class LiveFigures:
     def snapshot(self) -> dict:
         with self._lock:
             counts, states, lookups = dict(self.counts), dict(self.states), dict(self.lookups)
-            state, error = self.state, self.last_pipeline_error
+            state, error, missing = self.state, self.last_pipeline_error, self.imu_missing
         poses = sum(lookups.values())
-        return {"state": state, "pose_rate_hz": round(self.rate.rate(), 3),
+        return {"state": state, "imu_missing": list(missing),
+                "pose_rate_hz": round(self.rate.rate(), 3),
                 "capture_to_publish": self.capture_to_publish.snapshot(),
                 "receive_to_publish": self.receive_to_publish.snapshot(),
                 "stages_ms": self.stages.snapshot(),

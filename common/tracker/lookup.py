@@ -22,8 +22,9 @@ import numpy as np
 
 from common import quat
 from common.tracker.database import ActorDatabase
-from common.tracker.features import (END_EFFECTORS, FEATURE_DIM, FeatureError, bone_directions,
-                                     heading_quat, normalised_sensors, to_normalised)
+from common.tracker.features import (END_EFFECTORS, FEATURE_DIM, SENSOR_ROWS, FeatureError,
+                                     bone_directions, heading_quat, normalised_sensors,
+                                     to_normalised)
 from common.tracker.variants import Variant
 
 TAU1 = 1.15  # m, Eq. 8
@@ -119,11 +120,29 @@ def optical_lookup(adb: ActorDatabase, extrema_points, centroid, heading, tree=N
 
 # ------------------------------------------------------------------ inertial
 
-def inertial_lookup(adb: ActorDatabase, imu_quats) -> Hit:
-    """Nearest database pose to the bone directions of six IMU readings (6, 4), IMU_NAMES order."""
+def inertial_lookup(adb: ActorDatabase, imu_quats, ok=None) -> Hit:
+    """Nearest database pose to the bone directions of six IMU readings (6, 4), IMU_NAMES
+    order; with ``ok`` (6,) False for a missing sensor, on the others' directions only
+    (the root reading, which every direction is relative to, must be there)."""
     feature = bone_directions(_measured(imu_quats))
-    dist, idx = adb.inertial_tree.query(feature, eps=KD_EPS)
+    columns = _present_columns(ok)
+    if columns is None:
+        dist, idx = adb.inertial_tree.query(feature, eps=KD_EPS)
+    else:
+        dist, idx = adb.inertial_tree_of(columns).query(feature[list(columns)], eps=KD_EPS)
     return Hit(int(idx), float(dist))
+
+
+def _present_columns(ok) -> tuple[int, ...] | None:
+    """The inertial feature's columns of the sensors that are ok; None when all are."""
+    if ok is None:
+        return None
+    present = np.asarray(ok, dtype=bool)[SENSOR_ROWS]
+    if present.all():
+        return None
+    if not present.any():
+        raise QueryError("no IMU reading besides the root's: nothing to look up")
+    return tuple(3 * i + k for i in np.flatnonzero(present) for k in range(3))
 
 
 # ------------------------------------------------------------------ selection
@@ -144,9 +163,11 @@ def epsilon(eps, eps_bar) -> float:
     return float(np.abs(np.sort(e)[::-1] - np.sort(b)[::-1]).sum())
 
 
-def delta(adb: ActorDatabase, index: int, imu_quats) -> float:
-    """Δ(t) = Σ_b δ(q̂_X,b, q̂_S,b) (Eq. 7) between database pose ``index`` and the readings."""
-    return float(quat.angle_between(adb.sensors[index], _measured(imu_quats)).sum())
+def delta(adb: ActorDatabase, index: int, imu_quats, ok=None) -> float:
+    """Δ(t) = Σ_b δ(q̂_X,b, q̂_S,b) (Eq. 7) between database pose ``index`` and the readings,
+    over the sensors that are ok (all without ``ok``)."""
+    angles = quat.angle_between(adb.sensors[index], _measured(imu_quats))
+    return float(angles.sum() if ok is None else angles[np.asarray(ok, bool)[SENSOR_ROWS]].sum())
 
 
 def select(eps: float, delta: float, tau1: float = TAU1, tau2: float = TAU2) -> str:
@@ -228,11 +249,12 @@ class LookupStage:
         self._trees = trees
         self.eps_bar = EpsBar()
 
-    def __call__(self, ext, centroid, heading: float, imu_quats=None) -> LookupResult:
+    def __call__(self, ext, centroid, heading: float, imu_quats=None, ok=None) -> LookupResult:
         """``ext``: the frame's geodesic extrema; ``imu_quats``: the IMU readings once
-        t0 aligned them (None before, or without IMUs)."""
+        t0 aligned them (None before, or without IMUs); ``ok``: which of them are there
+        (None: all; a missing one is left out of both lookups and Eq. 7)."""
         v = self.variant
-        hit_i = inertial_lookup(self.adb, imu_quats) \
+        hit_i = inertial_lookup(self.adb, imu_quats, ok) \
             if imu_quats is not None and v.inertial_lookup else None
         hit_o = None
         if len(ext.points) >= _N and (hit_i is None or v.optical_lookup):
@@ -249,7 +271,7 @@ class LookupStage:
         if not self.eps_bar.ready:
             return LookupResult(hit_o, hit_i, "inertial")
         eps = epsilon(ext.eps, self.eps_bar.value)
-        dlt = delta(self.adb, hit_o.index, imu_quats)
+        dlt = delta(self.adb, hit_o.index, imu_quats, ok)
         return LookupResult(hit_o, hit_i, select(eps, dlt, self.tau1, self.tau2), eps, dlt)
 
 

@@ -29,7 +29,7 @@ import math
 import numpy as np
 
 from common import quat
-from common.sensors import MOUNTS
+from common.sensors import IMU_NAMES, MOUNTS
 
 _ROOT = 0  # index of the root sensor in IMU_NAMES
 _FORWARD = np.array([0.0, 0.0, 1.0])  # body front in the T-pose rest
@@ -68,18 +68,27 @@ class RootOrientation:
     def calibrated(self) -> bool:
         return self.alignment is not None
 
-    def offer(self, hips_rot: np.ndarray, q_s_root: np.ndarray, up: np.ndarray | None) -> bool:
-        """One frontal frame of t0: the tracked Hips rotation (camera space) and the root
-        reading; ``up`` = the floor normal in camera space, if known.  True once calibrated."""
-        self._samples.append((np.asarray(hips_rot, float), np.asarray(q_s_root, float)))
+    def offer(self, bone_rot: np.ndarray, q_s: np.ndarray, up: np.ndarray | None,
+              sensor: str = "root", hips_rot: np.ndarray | None = None) -> bool:
+        """One frontal frame of t0: a sensor's tracked bone rotation (camera space) and its
+        reading, the root's (the Hips) unless that one is silent; ``up`` = the floor
+        normal in camera space, if known; ``hips_rot``: the tracked Hips rotation when
+        ``sensor`` is another one.  Every frame of one t0 uses the same sensor.  True
+        once calibrated."""
+        self._samples.append((np.asarray(bone_rot, float), np.asarray(q_s, float),
+                              sensor, hips_rot))
+        if any(s != sensor for _, _, s, _ in self._samples):
+            self._samples = self._samples[-1:]      # the sensor changed: start again
         if len(self._samples) < self.frames:
             return False
-        hips = np.array([h for h, _ in self._samples])
-        q_s = np.array([q for _, q in self._samples])
-        self.alignment = _gravity_alignment(hips, q_s, up) if up is not None \
-            else _mean_alignment(hips, q_s)
-        self._q_x_t0 = quat.mul(self.alignment, q_s[0])
-        self._f_t0 = quat.rotate(self.hips_rotation(q_s[0]), _FORWARD)
+        bones = np.array([b for b, _, _, _ in self._samples])
+        q_s = np.array([q for _, q, _, _ in self._samples])
+        mount = MOUNTS[IMU_NAMES.index(sensor)]
+        self.alignment = _gravity_alignment(bones, q_s, up, mount) if up is not None \
+            else _mean_alignment(bones, q_s, mount)
+        q_root = q_s[0] if sensor == "root" else self.root_reading(self._samples[0][3])
+        self._q_x_t0 = quat.mul(self.alignment, q_root)
+        self._f_t0 = quat.rotate(self.hips_rotation(q_root), _FORWARD)
         self._samples.clear()
         return True
 
@@ -95,26 +104,35 @@ class RootOrientation:
         """Camera-space Hips rotation q_X,root(t) ∘ M_root⁻¹."""
         return quat.mul(self.sensors_in_camera(q_s_root), quat.conj(MOUNTS[_ROOT]))
 
+    def root_reading(self, hips_rot: np.ndarray) -> np.ndarray:
+        """The root reading (IMU frame) a camera-space Hips rotation implies: the
+        inverse of :meth:`hips_rotation`, for a frame whose root sensor is silent."""
+        return quat.normalize(quat.mul(quat.mul(quat.conj(self.alignment), hips_rot),
+                                       MOUNTS[_ROOT]))
+
     def front(self, q_s_root: np.ndarray) -> np.ndarray:
         """f(t) of Eq. 1 (camera space, unit)."""
         q_x = self.sensors_in_camera(q_s_root)
         return quat.rotate(quat.mul(q_x, quat.conj(self._q_x_t0)), self._f_t0)
 
 
-def _mean_alignment(hips: np.ndarray, q_s: np.ndarray) -> np.ndarray:
+def _mean_alignment(bones: np.ndarray, q_s: np.ndarray, mount: np.ndarray) -> np.ndarray:
     """The paper's A per frame, averaged (principal eigenvector of Σ q qᵀ)."""
-    per_frame = quat.mul(quat.mul(hips, MOUNTS[_ROOT]), quat.conj(q_s))
+    per_frame = quat.mul(quat.mul(bones, mount), quat.conj(q_s))
     _, vecs = np.linalg.eigh(per_frame.T @ per_frame)
     return quat.canonical(vecs[:, -1])
 
 
-def _gravity_alignment(hips: np.ndarray, q_s: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """A with A[+z_IMU] = up; its heading about ``up`` the circular mean over the frames."""
+def _gravity_alignment(bones: np.ndarray, q_s: np.ndarray, up: np.ndarray,
+                       mount: np.ndarray) -> np.ndarray:
+    """A with A[+z_IMU] = up; its heading about ``up`` the circular mean over the frames
+    of the angle between the bone's front (+z of its frame, horizontal enough in the
+    frontal standing frames of t0) as tracked and as the sensor measures it."""
     up = up / np.linalg.norm(up)
     g = _shortest_arc(_IMU_UP, up)
-    imu_hips = quat.mul(quat.mul(g, q_s), quat.conj(MOUNTS[_ROOT]))
+    imu_bones = quat.mul(quat.mul(g, q_s), quat.conj(mount))
     angles = []
-    for tracked, measured in zip(hips, imu_hips):
+    for tracked, measured in zip(bones, imu_bones):
         a = _horizontal(quat.rotate(measured, _FORWARD), up)
         b = _horizontal(quat.rotate(tracked, _FORWARD), up)
         angles.append(math.atan2(float(np.dot(np.cross(a, b), up)), float(np.dot(a, b))))

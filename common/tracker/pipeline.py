@@ -28,12 +28,12 @@ import numpy as np
 from common import quat
 from common.body import FittedBody
 from common.camera import Intrinsics
-from common.sensors import IMU_NAMES
+from common.sensors import IMU_BONE_INDEX, IMU_NAMES
 from common.skeleton import N_PARAMS
 from common.tracker import lookup
 from common.tracker.database import ActorDatabase
 from common.tracker.energy import Observation, observe, orientation_targets
-from common.tracker.features import heading_of
+from common.tracker.features import SENSOR_ROWS, heading_of
 from common.tracker.fusion import FusionResult, fuse
 from common.tracker.geodesic import Extrema, geodesic_extrema
 from common.tracker.imu_sync import ImuSample
@@ -45,6 +45,10 @@ from common.tracker.variants import Variant, variant as variant_named
 from common.tracker.visibility import Visibility, VisibilityModel
 
 _ALL_PARAMS = np.arange(N_PARAMS, dtype=np.int32)
+_ROOT_IMU = IMU_NAMES.index("root")
+# With the root sensor silent, t0 aligns on the first of these that reports: the bones
+# depth tracks best in a frontal standing pose first, the forearms last.
+T0_FALLBACK = ("head", "lleg", "rleg", "larm", "rarm")
 
 
 @dataclass(frozen=True)
@@ -97,6 +101,7 @@ class TrackResult:
     visibility: dict
     energy: float | None
     trace: FrameTrace
+    imu_missing: tuple[str, ...] = ()   # IMUs whose readings the frame was tracked without
 
     @property
     def timings_ms(self) -> dict:
@@ -143,10 +148,17 @@ class Tracker:
 
     # ------------------------------------------------------------------ per frame
     def process(self, depth: np.ndarray, scale: float, imu: ImuSample | None) -> TrackResult:
+        result = self._process(depth, scale, imu)
+        result.imu_missing = _missing(imu) if self.variant.imu else ()
+        return result
+
+    def _process(self, depth: np.ndarray, scale: float, imu: ImuSample | None) -> TrackResult:
         clock = _Clock()
         var = self.variant
-        imu_ok = var.imu and imu is not None and bool(imu.ok.all())
-        aligned = imu_ok and self.orientation.calibrated
+        full = var.imu and imu is not None and bool(imu.ok.all())
+        sample, imu = imu, self._readings(imu)
+        aligned = imu is not None and self.orientation.calibrated
+        present = None if full else imu.ok if imu is not None else None
         if aligned and not var.depth_after_t0:
             return self._inertial_only(imu, clock)
         # 1 segmentation
@@ -168,7 +180,7 @@ class Tracker:
             heading = math.atan2(front[0], front[2])
         clock.lap("orientation")
         # 4 database lookups and Eq. 8
-        found = self.lookup(ext, seg.centroid, heading, imu.quat if aligned else None)
+        found = self.lookup(ext, seg.centroid, heading, imu.quat if aligned else None, present)
         trace = FrameTrace(seg.n, ext, heading, aligned, found)
         if found.kind == "none":  # too few extrema and no IMU: nothing to look up
             return self._lost(dataclasses.replace(trace, timings_ms=clock.laps_ms()))
@@ -186,8 +198,9 @@ class Tracker:
             v = dataclasses.replace(v, model_vertices=self.fixed_vertices, active=_ALL_PARAMS)
         clock.lap("visibility")
         # 6-7 two local optimisations and late fusion
-        orient = orientation_targets(self.orientation.sensors_in_camera(imu.quat),
-                                     self._orient_weights, self._orient_whole) \
+        weights = self._orient_weights if present is None else self._orient_weights * present
+        orient = orientation_targets(self.orientation.sensors_in_camera(imu.quat), weights,
+                                     self._orient_whole) \
             if var.orientation_term and aligned else None
         fused = None
         if len(v.surface):
@@ -199,8 +212,8 @@ class Tracker:
             # it for an empty X_act.
             final, energy = x_s.copy(), None
         clock.lap("optimize")
-        if var.imu and imu_ok and not self.orientation.calibrated:
-            self._maybe_calibrate(front, final, imu)
+        if var.imu and sample is not None and not self.orientation.calibrated:
+            self._maybe_calibrate(front, final, sample)
         # "init" only until t0; after it, a frame without IMU readings is tracked on depth.
         state = "init" if var.imu and not self.orientation.calibrated else "tracking"
         vis = {} if var.fixed_correspondences else v.part_visibility
@@ -215,28 +228,51 @@ class Tracker:
 
     def imu_only(self, imu: ImuSample | None) -> TrackResult | None:
         """A pose from the IMUs alone, as the ``imu`` variant tracks after t0 (state
-        "imu_only"): None without IMUs in this variant, t0, a last pose, or a full set
-        of readings.  It does not become the last pose: the depth fit resumes from its own."""
-        if (imu is None or not self.variant.imu or not bool(imu.ok.all())
-                or not self.orientation.calibrated or self.last is None):
+        "imu_only"): None without IMUs in this variant, t0, a last pose, or usable
+        readings.  It does not become the last pose: the depth fit resumes from its own."""
+        readings = self._readings(imu)
+        if readings is None or not self.orientation.calibrated or self.last is None:
             return None
-        params = self.inertial_params(imu)
+        params = self.inertial_params(readings)
         pos, rot = self.model.joints(params)
         return TrackResult(params, pos, quat.canonical(rot), "imu_only", "inertial", {}, None,
-                           FrameTrace(aligned=True))
+                           FrameTrace(aligned=True), _missing(imu))
 
     def inertial_params(self, imu: ImuSample) -> np.ndarray:
         """A pose from the IMUs alone (needs t0 and a last pose): the inertial lookup's
         pose, the root rotation from the root IMU, the root position where the last
         pose had it (without depth nothing else tells it)."""
         hips = self.orientation.hips_rotation(imu.quat[0])
-        hit = lookup.inertial_lookup(self.adb, imu.quat)
+        hit = lookup.inertial_lookup(self.adb, imu.quat, None if imu.ok.all() else imu.ok)
         params = self.adb.params[hit.index].copy()
         params[3:6] = _root_angles(hips)
         params[0:3] = self.last[0:3]
         return params
 
     # ------------------------------------------------------------------ helpers
+    def _readings(self, imu: ImuSample | None) -> ImuSample | None:
+        """The readings this frame can use: all six; or, once t0 aligned them, those
+        that are there when some are missing (a sensor gone silent), with a missing root
+        reading replaced by the one the last pose's Hips imply (every other reading is
+        looked up relative to it).  None without IMUs, or with nothing to use: before
+        t0 (which aligns on a full set), or with no reading besides the root's."""
+        if not self.variant.imu or imu is None:
+            return None
+        if bool(imu.ok.all()):
+            return imu
+        if not self.orientation.calibrated or not imu.ok[SENSOR_ROWS].any():
+            return None
+        if imu.ok[_ROOT_IMU]:
+            return imu
+        if self.last is None:
+            return None
+        _, rot = self.model.joints(self.last)
+        readings = imu.quat.copy()
+        readings[_ROOT_IMU] = self.orientation.root_reading(rot[0])   # joint 0: the Hips
+        ok = imu.ok.copy()
+        ok[_ROOT_IMU] = True
+        return ImuSample(imu.t, readings, ok)
+
     def _inertial_only(self, imu: ImuSample, clock) -> TrackResult:
         """The imu variant after t0 (score it root-relative)."""
         params = self.inertial_params(imu)
@@ -246,11 +282,17 @@ class Tracker:
 
     def _maybe_calibrate(self, front: np.ndarray, params: np.ndarray, imu: ImuSample) -> None:
         """t0: the first frames whose torso faces the camera (``front``: this frame's
-        torso-plane front direction) fix the IMU alignment."""
+        torso-plane front direction) fix the IMU alignment, from the root sensor, or
+        with the root silent from the first of T0_FALLBACK that is there."""
         if math.degrees(math.acos(min(1.0, -front[2]))) > self.settings.frontal_deg:
             return
+        sensor = next((n for n in ("root", *T0_FALLBACK) if imu.ok[IMU_NAMES.index(n)]), None)
+        if sensor is None:
+            return
         _, rot = self.model.joints(params)
-        self.orientation.offer(rot[0], imu.quat[0], self.segmenter.up())
+        k = IMU_NAMES.index(sensor)
+        self.orientation.offer(rot[IMU_BONE_INDEX[k]], imu.quat[k], self.segmenter.up(),
+                               sensor, rot[0])
 
     def _finish(self, params, state, kind, vis, energy, trace, clock) -> TrackResult:
         self.last = params
@@ -264,6 +306,11 @@ class Tracker:
         params = self.last if self.last is not None else np.zeros(N_PARAMS)
         pos, rot = self.model.joints(params)
         return TrackResult(params, pos, quat.canonical(rot), "lost", "none", {}, None, trace)
+
+
+def _missing(imu: ImuSample | None) -> tuple[str, ...]:
+    """Names of the IMUs without a reading in ``imu`` (all of them without a sample)."""
+    return IMU_NAMES if imu is None else tuple(n for n, ok in zip(IMU_NAMES, imu.ok) if not ok)
 
 
 def _centroid_shift(centroid: np.ndarray, seen: np.ndarray) -> np.ndarray:

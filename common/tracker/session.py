@@ -53,7 +53,7 @@ class TrackingSession:
             type="pose", source=self.source, seq=self._seq, t=stamp, t_pub=self._clock(),
             joints=JOINTS, parents=PARENTS, position=result.positions,
             rotation=result.rotations, state=result.state, lookup=result.lookup,
-            visibility=result.visibility, energy=result.energy)
+            visibility=result.visibility, energy=result.energy, imu_missing=result.imu_missing)
         self._seq += 1
         return msg
 

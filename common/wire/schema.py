@@ -332,7 +332,8 @@ class ImuBundle:
 class PoseMessage:
     """A tracked ("pose") or ground-truth ("truth") skeleton pose in camera
     space: ``position`` (J, 3) metres, ``rotation`` (J, 4) global w x y z.
-    ``in_view`` is required for truth and None for pose."""
+    ``in_view`` is required for truth and None for pose.  ``imu_missing`` (pose,
+    optional: older senders have none) names the IMUs the frame was tracked without."""
     type: str
     source: str
     seq: int
@@ -347,6 +348,7 @@ class PoseMessage:
     visibility: dict = field(default_factory=dict)
     energy: float | None = None
     in_view: float | None = None
+    imu_missing: tuple[str, ...] = ()
 
     def __post_init__(self):
         _coerce(self, "type", _as_choice, POSE_TYPES, "wrong-message-type")
@@ -370,6 +372,10 @@ class PoseMessage:
             _coerce(self, "in_view", _as_share)
         elif self.in_view is not None:
             raise SchemaError("bad-value", "PoseMessage.in_view belongs to truth messages only")
+        if self.imu_missing:
+            _coerce(self, "imu_missing", _as_names)
+        else:
+            object.__setattr__(self, "imu_missing", ())
 
     def to_map(self) -> dict:
         m = {"v": SCHEMA_VERSION, "type": self.type, "source": self.source, "seq": self.seq,
@@ -379,6 +385,8 @@ class PoseMessage:
              "lookup": self.lookup, "visibility": dict(self.visibility), "energy": self.energy}
         if self.type == "truth":
             m["in_view"] = self.in_view
+        elif self.imu_missing:
+            m["imu_missing"] = list(self.imu_missing)
         return m
 
 
@@ -464,6 +472,8 @@ def _pose_from_map(m: dict) -> PoseMessage:
     fields = {name: _field(m, name) for name in _POSE_FIELDS}
     if fields["type"] == "truth":
         fields["in_view"] = _field(m, "in_view")
+    else:
+        fields["imu_missing"] = m.get("imu_missing", ())
     return PoseMessage(**fields)
 
 
