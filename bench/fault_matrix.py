@@ -65,6 +65,7 @@ from stack import (HANG_BOUND_S, STACK_DB_CLIPS, TRACKER, Processes,  # noqa: E4
 from clients.api import PoseClient  # noqa: E402
 from common import config  # noqa: E402
 from common.net.transport import free_port, loopback_args  # noqa: E402
+from common.sensors import IMU_NAMES  # noqa: E402
 from common.sources.replay import plan_replay  # noqa: E402
 from common.tracker.database import PoseDatabase  # noqa: E402
 from common.wire.rec_info import SeqGaps  # noqa: E402
@@ -90,6 +91,7 @@ class Seen:
     seq: int
     state: str
     lookup: str
+    imu_missing: tuple[str, ...] = ()
 
 
 def tracking(s: Seen) -> bool:
@@ -111,7 +113,7 @@ class Receiver:
             for pose in self.client.poses(timeout=0.5):
                 with self._lock:
                     self._seen.append(Seen(pose.t_recv, pose.t, pose.seq, pose.state,
-                                           pose.lookup))
+                                           pose.lookup, pose.message.imu_missing))
 
     def between(self, since: float, until: float = float("inf")) -> list[Seen]:
         with self._lock:
@@ -445,13 +447,37 @@ def _imu_only(stack: Stack, r: Result, during: list[Seen], t_fault: float) -> No
         r.detail.append(f"first imu_only {first:.2f} s after the fault")
 
 
-def _depth_only(stack: Stack, r: Result, during: list[Seen], t_fault: float) -> None:
-    late = [s for s in during if s.t_recv > t_fault + 0.5]   # IMU readings 0.1 s old still count
+def _late(stack: Stack, r: Result, during: list[Seen], t_fault: float) -> list[Seen] | None:
+    """The poses from 0.5 s after the fault (IMU readings 0.1 s old still count), or
+    None (and a failure) when they stopped."""
+    late = [s for s in during if s.t_recv > t_fault + 0.5]
     span = (late[-1].t_recv - late[0].t_recv) if len(late) > 1 else 0.0
     if span < 1.0 or len(late) / span < 0.3 * stack.depth_fps:
-        r.fail("poses stopped without IMUs")
-    elif any(s.lookup == "inertial" for s in late):
+        r.fail("poses stopped")
+        return None
+    return late
+
+
+def _depth_only(stack: Stack, r: Result, during: list[Seen], t_fault: float) -> None:
+    late = _late(stack, r, during, t_fault)
+    if late is not None and any(s.lookup == "inertial" for s in late):
         r.fail("inertial lookups without IMU readings")
+
+
+def _five_imus(stack: Stack, r: Result, during: list[Seen], t_fault: float) -> None:
+    """One IMU dead: tracking goes on with the other five, and every pose names it."""
+    late = _late(stack, r, during, t_fault)
+    if late is None:
+        return
+    states = Counter(s.state for s in late)
+    # A frame with no reading near it at all (the gateway stalled on a busy machine)
+    # names all six; any other set means the dead sensor was not seen as dead.
+    missing = Counter(s.imu_missing for s in late)
+    if set(states) != {"tracking"}:
+        r.fail(f"not tracking with five IMUs: {dict(states)}")
+    elif missing[(DEAD_SENSOR,)] < 0.9 * len(late) \
+            or set(missing) - {(DEAD_SENSOR,), IMU_NAMES}:
+        r.fail(f"poses do not name the dead {DEAD_SENSOR}: {dict(missing)}")
 
 
 CHECKS = {"depth": _imu_only, "imu": _depth_only}
@@ -522,7 +548,7 @@ def one_imu_silent(stack: Stack, r: Result, t0: float) -> None:
     _lost_while(stack, r, t_dead, t_back)
     r.detail.append(f"{DEAD_SENSOR} dead {SILENCE_S:.0f} s: {states_of(during)}")
     r.figures["dead_sensor"] = Counter((s.state, s.lookup) for s in during)
-    _depth_only(stack, r, during, t_dead - 0.5)
+    _five_imus(stack, r, during, t_dead - 0.5)
 
 
 def kill_tracker(stack: Stack, r: Result, t0: float) -> None:

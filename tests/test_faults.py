@@ -52,10 +52,12 @@ def test_the_stack_recovers(matrix, name):
     assert r.recovery_s is not None and r.recording == "readable"
 
 
-def test_one_dead_imu_leaves_depth_only_tracking(matrix):
+def test_one_dead_imu_keeps_tracking_on_the_other_five(matrix):
+    # The scenario's own check: every pose from 0.5 s on "tracking" and naming the dead
+    # sensor; here, that the five still took part (Eq. 8 chose the inertial hit at times).
     seen = matrix[0]["one_imu_silent"].figures["dead_sensor"]
-    assert seen[("tracking", "optical")] >= 0.8 * sum(seen.values()), seen
-    assert not any(lookup == "inertial" for _, lookup in seen), seen
+    assert seen[("tracking", "optical")] + seen[("tracking", "inertial")] \
+        >= 0.8 * sum(seen.values()), seen
 
 
 def test_the_killed_recorder_kept_what_it_had_written(matrix):
