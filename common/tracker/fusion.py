@@ -64,3 +64,29 @@ def fuse(x_db, x_last, x_s_db, data: Observation, visibility: Visibility,
     params = np.where(inactive, x_s_db, results[which].params)
     timings["total"] = (time.perf_counter() - t0) * 1e3
     return FusionResult(params, results[which].energy, which, results, timings)
+
+
+def fuse_dense(x_db, x_last, x_s_db, image, active, solver, orient=None,
+               prior=None) -> FusionResult:
+    """Late fusion with the dense stage (variant ``dense``): the same two starts over
+    the same X_act (``active``), the lower dense energy wins; ``image`` is
+    ``DenseImage.observe``'s, ``prior`` the temporal term's predicted pose."""
+    t0 = time.perf_counter()
+    x_s_db = check_params(x_s_db)
+    starts = {"db": check_params(x_db)}
+    if x_last is not None:
+        starts["last"] = check_params(x_last)
+    inactive = np.ones(N_PARAMS, bool)
+    inactive[active] = False
+    if len(active) == 0:
+        return FusionResult(x_s_db.copy(), float("nan"), "inertial",
+                            timings={"total": (time.perf_counter() - t0) * 1e3})
+    results, timings = {}, {}
+    for name, start in starts.items():
+        results[name] = solver.solve(np.where(inactive, x_s_db, start), image, active, orient,
+                                     prior)
+        timings[name] = results[name].ms
+    which = min(results, key=lambda k: (results[k].energy, k != "db"))
+    params = np.where(inactive, x_s_db, results[which].params)
+    timings["total"] = (time.perf_counter() - t0) * 1e3
+    return FusionResult(params, results[which].energy, which, results, timings)

@@ -32,9 +32,10 @@ from common.sensors import IMU_BONE_INDEX, IMU_NAMES
 from common.skeleton import N_PARAMS
 from common.tracker import lookup
 from common.tracker.database import ActorDatabase
+from common.tracker.dense import DenseImage, DenseParams, DenseSolver
 from common.tracker.energy import Observation, observe, orientation_targets
 from common.tracker.features import SENSOR_ROWS, heading_of
-from common.tracker.fusion import FusionResult, fuse
+from common.tracker.fusion import FusionResult, fuse, fuse_dense
 from common.tracker.geodesic import Extrema, geodesic_extrema
 from common.tracker.imu_sync import ImuSample
 from common.tracker.optimize import Solver, SolverParams
@@ -68,6 +69,7 @@ class TrackerSettings:
     orient_sensors: tuple[str, ...] = ("larm", "rarm", "lleg", "rleg", "head")
     orient_whole: tuple[str, ...] = ("lleg", "rleg", "head")
     solver: SolverParams = field(default_factory=SolverParams)
+    dense: DenseParams = field(default_factory=DenseParams)   # the dense variant's stage 6
 
 
 @dataclass(frozen=True)
@@ -126,6 +128,9 @@ class Tracker:
         self.vis_model = VisibilityModel(fitted, intr, tau3=settings.tau3)
         self.model = self.vis_model.pose
         self.solver = Solver(self.model, settings.solver)
+        if self.variant.generative == "dense":
+            self.dense_solver = DenseSolver(self.model, intr, settings.dense)
+            self.dense_image = DenseImage(intr, settings.dense)
         self.segmenter = Segmenter(intr)
         self.orientation = RootOrientation()
         self.lookup = lookup_stage or lookup.LookupStage(
@@ -133,6 +138,7 @@ class Tracker:
             optical_index.tree if optical_index is not None else None)
         self.fixed_vertices = _spread_vertices(fitted, settings.fixed_correspondences)
         self.last: np.ndarray | None = None
+        self.before: np.ndarray | None = None   # the pose before the last (the dense prior)
         self._orient_weights = settings.orient_weight * np.array(
             [n in settings.orient_sensors for n in IMU_NAMES], dtype=np.float64)
         self._orient_whole = np.array([n in settings.orient_whole for n in IMU_NAMES])
@@ -144,7 +150,7 @@ class Tracker:
     def reset(self) -> None:
         """Re-initialise (t0 again): forget the alignment and the last pose."""
         self.orientation.reset()
-        self.last = None
+        self.last = self.before = None
 
     # ------------------------------------------------------------------ per frame
     def process(self, depth: np.ndarray, scale: float, imu: ImuSample | None) -> TrackResult:
@@ -203,7 +209,12 @@ class Tracker:
                                      self._orient_whole) \
             if var.orientation_term and aligned else None
         fused = None
-        if len(v.surface):
+        if var.generative == "dense":
+            image = self.dense_image.observe(seg.mask, seg.points, seg.pixels)
+            fused = fuse_dense(x_db, self.last, x_s, image, v.active, self.dense_solver, orient,
+                               self.dense_solver.predict(self.last, self.before))
+            final, energy = fused.params, fused.energy
+        elif len(v.surface):
             fused = fuse(x_db, self.last, x_s, obs, v, self.solver, orient)
             final, energy = fused.params, fused.energy
         else:
@@ -295,7 +306,7 @@ class Tracker:
                                sensor, rot[0])
 
     def _finish(self, params, state, kind, vis, energy, trace, clock) -> TrackResult:
-        self.last = params
+        self.before, self.last = self.last, params
         pos, rot = self.model.joints(params)
         clock.lap("fusion")
         return TrackResult(params, pos, quat.canonical(rot), state, kind, vis,

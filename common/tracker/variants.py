@@ -26,11 +26,15 @@ class Variant:
     fixed_correspondences: bool = False  # Baak et al.: fixed C_X and every parameter active,
                                         #   always (the IMU variants do so only before t0)
     depth_after_t0: bool = True         # False: after t0 the pose comes from the IMUs alone
+    generative: str = "sparse"          # stage 6: "sparse", the paper's Eq. 3-5 (common.tracker.
+                                        #   optimize); "dense", every pixel (common.tracker.dense)
 
     def __post_init__(self):
         if self.optical_index not in ("tips", "rendered"):
             raise ValueError(f"optical_index must be 'tips' or 'rendered', "
                              f"got {self.optical_index!r}")
+        if self.generative not in ("sparse", "dense"):
+            raise ValueError(f"generative must be 'sparse' or 'dense', got {self.generative!r}")
         if not self.imu and (self.inertial_lookup or self.orientation_term
                              or not self.depth_after_t0):
             raise ValueError(f"variant {self.name}: without IMUs there is no inertial lookup, "
@@ -41,6 +45,9 @@ _ALL = (
     Variant("hdb", "the full method (paper's hDB): both lookups chosen by Eq. 8"),
     Variant("hdbi", "hdb with the IMUs' orientations in the local optimisation's energy",
             orientation_term=True),
+    Variant("dense", "hdbi's stages with the dense generative stage: the model against "
+                     "every visible pixel, the silhouette and the IMU axes", orientation_term=True,
+            generative="dense"),
     Variant("hdbr", "hdb whose optical lookup searches the poses' rendered extrema",
             optical_index="rendered"),
     Variant("odb", "optical lookup only (oDB)", inertial_lookup=False),

@@ -1,0 +1,245 @@
+"""Tracker stage 6, variant ``dense``: the generative fit against every visible pixel.
+
+The paper's energy (Eq. 3-5) compares a few dozen extrema and their nearest
+points; it cannot tell an arm held in front of the torso from the torso.
+This stage compares the model with the whole depth image instead, and
+re-associates every iteration (docs/tracker_stages.md, "Dense generative
+stage"):
+
+- model -> data, projective: each visible vertex (of a spread subset) is
+  projected into the depth image and compared with the observed surface at
+  its pixel, point-to-plane on the observed normal, gated in depth so an
+  occluder does not pull;
+- silhouette: a visible vertex that projects off the person is pulled
+  towards the ray of the nearest person pixel (a feature transform of the
+  mask), which stops a limb from hiding beside the body;
+- data -> model: a spread subsample of the person's pixels, each to the
+  nearest visible vertex, point-to-plane on the model's normal;
+- the IMU orientation term of hdbi, joint limits as a smooth penalty, and a
+  temporal term towards the velocity-predicted pose.
+
+All terms are robust (Geman–McClure) means over their rows; every weight and
+scale is a field of :class:`DenseWeights`.  The solver is Levenberg–Marquardt
+over the active parameters with exact Jacobians (``common.kernels.dense``).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import astuple, dataclass, field
+
+import numpy as np
+
+from common.camera import Intrinsics
+from common.kernels import dense as kernel
+from common.kernels.depth_image import depth_normals, feature_transform
+from common.kernels.energy import Orient
+from common.skeleton import LIMITS, N_PARAMS
+from common.tracker.energy import EnergyError, PoseModel, check_orient, check_params
+
+TERM_NAMES = ("model", "silhouette", "data", "orient", "temporal", "limits")
+
+
+@dataclass(frozen=True)
+class DenseWeights:
+    """Every weight and scale of the dense energy, in one place.
+
+    A term's energy is weight × the mean over its rows of ρ(r/σ),
+    ρ(s) = s²/(1+s²): a row near its optimum costs (r/σ)², a gated or far
+    row costs 1 (an outlier's price), so a weight says what a term is worth
+    when every row is an outlier.  Scales follow the sensor and the model:
+    σ_model = 2 cm is the depth noise at 3-4 m plus the mesh's misfit to a
+    body; σ_sil 3 cm is a pixel at 4 m plus the silhouette's noise; the gates
+    are the largest misfit a right association shows (10 cm in depth, 15 cm
+    in space); σ_orient = 0.1 is the chord of ~6°, an IMU's orientation error
+    after its mounting; the temporal scales are what a body part moves
+    beyond its predicted path in one frame at 30 Hz.
+    """
+    model: float = 1.0            # model -> data, point-to-plane
+    sigma_model: float = 0.02     # m
+    gate_model: float = 0.10      # m, |z_model - z_observed| beyond which a row is an outlier
+    silhouette: float = 1.0       # visible model points off the person
+    sigma_sil: float = 0.03       # m, at the vertex's depth
+    data: float = 1.0             # data -> model, point-to-plane
+    sigma_data: float = 0.02      # m
+    gate_data: float = 0.15       # m, to the nearest visible vertex
+    orient: float = 0.5           # the IMUs' bone axes (hdbi's sensors)
+    sigma_orient: float = 0.1     # chord of a unit axis (~6°)
+    temporal: float = 0.02        # towards the velocity-predicted pose
+    sigma_rot: float = 0.1        # rad per frame
+    sigma_trans: float = 0.03     # m per frame
+    limits: float = 1.0           # inside limit_margin of a joint limit
+    limit_margin: float = math.radians(5.0)
+    visible_tol: float = 0.03     # m behind the z-buffer a vertex still counts as seen
+
+
+@dataclass(frozen=True)
+class DenseParams:
+    n_iter: int = 4               # LM iterations, each re-associating
+    damping: float = 0.01         # first LM damping (relative to the diagonal)
+    n_samples: int = 1000         # data -> model samples (about; a regular pixel grid)
+    subset_cell: float = 0.03     # m: one model -> data vertex per cube of this edge (rest mesh)
+    zbuf_scale: int = 2           # the visibility z-buffer at 1/this of the image
+    normal_step: int = 2          # px between the neighbours a normal is taken from
+    normal_jump: float = 0.05     # m: a larger depth step is an edge, not the surface
+    velocity_decay: float = 0.5   # the predicted pose: last + this × (last - the one before)
+    weights: DenseWeights = field(default_factory=DenseWeights)
+
+
+@dataclass(frozen=True)
+class DenseResult:
+    params: np.ndarray     # (42,) optimised pose
+    energy: float          # dense energy at params (fresh associations)
+    start_energy: float
+    terms: dict            # term -> energy at params
+    history: np.ndarray    # (n_iter + 1,) kept energy per iteration
+    ms: float
+
+
+def rest_normals(verts: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals of a mesh (outward for counter-clockwise faces)."""
+    v = np.asarray(verts, dtype=np.float64)
+    t = np.asarray(tris, dtype=np.int64)
+    face = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    out = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(out, t[:, k], face)
+    norm = np.linalg.norm(out, axis=1, keepdims=True)
+    return np.ascontiguousarray(out / np.where(norm > 0, norm, 1.0))
+
+
+def spread_subset(verts: np.ndarray, cell: float) -> np.ndarray:
+    """One vertex per occupied cube of edge ``cell`` (the first in index order), sorted."""
+    keys = np.floor((verts - verts.min(axis=0)) / cell).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return np.sort(first).astype(np.int32)
+
+
+def new_work(model: PoseModel, intr: Intrinsics, zbuf_scale: int) -> kernel.Work:
+    rig = model.rig
+    nj, nv, p = len(rig.parents), len(rig.verts), N_PARAMS
+    zh, zw = -(-intr.height // zbuf_scale), -(-intr.width // zbuf_scale)
+    return kernel.Work(
+        pos=np.empty((nj, 3)), rot=np.empty((nj, 4)), axes=np.empty((p, 3)),
+        mats=np.empty((nj, 3, 4)), verts=np.empty((nv, 3)), normals=np.empty((nv, 3)),
+        facing=np.empty(nv, np.bool_), visible=np.empty(nv, np.bool_),
+        zbuf=np.empty((zh, zw)), vis_pts=np.empty((nv, 3)), vis_idx=np.empty(nv, np.int32),
+        origin=np.empty(3), dims=np.empty(3, np.int64),
+        start=np.empty(kernel.MAX_GRID_CELLS + 1, np.int32), order=np.empty(nv, np.int32),
+        cell_id=np.empty(nv, np.int32), jac=np.empty(p), touched=np.empty(p, np.int32),
+        mark=np.zeros(p, np.int64), stamp=np.zeros(1, np.int64),
+        h=np.empty((p, p)), b=np.empty(p), h_try=np.empty((p, p)), b_try=np.empty(p),
+        terms=np.empty(kernel.N_TERMS), terms_try=np.empty(kernel.N_TERMS))
+
+
+class DenseImage:
+    """What one depth frame offers the dense terms (built once per frame)."""
+
+    def __init__(self, intr: Intrinsics, params: DenseParams = DenseParams()):
+        h, w = intr.height, intr.width
+        self.intr = intr
+        self.params = params
+        self._points = np.zeros((h, w, 3))
+        self._normals = np.zeros((h, w, 3))
+        self._near_v = np.empty((h, w), np.int32)
+        self._near_u = np.empty((h, w), np.int32)
+        n = max(h, w)
+        self._scratch = (np.empty((h, w), np.int32), np.empty(n, np.int32), np.empty(n + 1),
+                         np.empty(n))
+
+    def observe(self, mask: np.ndarray, points: np.ndarray, pixels: np.ndarray) -> kernel.Image:
+        """The person's mask (H, W) bool, points (N, 3) and flat pixel indices (N,)
+        (``Segmentation``) as the kernel reads them."""
+        intr, p = self.intr, self.params
+        if mask.shape != (intr.height, intr.width) or mask.dtype != np.bool_:
+            raise EnergyError(f"mask must be bool {(intr.height, intr.width)}, "
+                              f"got {mask.dtype} {mask.shape}")
+        flat = self._points.reshape(-1, 3)
+        flat[pixels] = points
+        depth_normals(self._points, mask, p.normal_step, p.normal_jump, self._normals)
+        feature_transform(mask, self._near_v, self._near_u, *self._scratch)
+        return kernel.Image(mask, self._points, self._normals, self._near_v, self._near_u,
+                            _samples(points, pixels, intr.width, p.n_samples),
+                            float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy))
+
+
+def _samples(points: np.ndarray, pixels: np.ndarray, width: int, target: int) -> np.ndarray:
+    """The person's points on a regular pixel grid of about ``target`` points."""
+    stride = max(1, int(round(math.sqrt(len(points) / max(target, 1)))))
+    if stride == 1:
+        return np.ascontiguousarray(points)
+    u, v = pixels % width, pixels // width
+    keep = (u % stride == 0) & (v % stride == 0)
+    return np.ascontiguousarray(points[keep])
+
+
+class DenseSolver:
+    """Minimises the dense energy from a start pose over a set of active parameters."""
+
+    def __init__(self, model: PoseModel, intr: Intrinsics, params: DenseParams = DenseParams()):
+        if not isinstance(model, PoseModel):
+            raise EnergyError(f"need a PoseModel, got {type(model).__name__}")
+        _check(params)
+        self.model = model
+        self.params = params
+        fitted = model.fitted.model
+        self.surface = kernel.Surface(rest_normals(fitted.verts, fitted.tris),
+                                      spread_subset(fitted.verts, params.subset_cell))
+        self.terms = kernel.Terms(*(float(v) for v in astuple(params.weights)))
+        self.work = new_work(model, intr, params.zbuf_scale)
+        self._lo = np.ascontiguousarray(LIMITS[:, 0])
+        self._hi = np.ascontiguousarray(LIMITS[:, 1])
+        self._wrap = np.isfinite(self._lo) & (self._hi - self._lo >= 2 * np.pi - 1e-9)
+        self._history = np.empty(params.n_iter + 1)
+        self._no_prior = np.zeros(N_PARAMS)
+
+    def limit(self, params) -> np.ndarray:
+        p = check_params(params).copy()
+        w = self._wrap
+        p[w] = self._lo[w] + np.mod(p[w] - self._lo[w], self._hi[w] - self._lo[w])
+        return np.clip(p, self._lo, self._hi)
+
+    def predict(self, last: np.ndarray | None, before: np.ndarray | None) -> np.ndarray | None:
+        """The temporal term's target: the last pose moved on by its damped velocity."""
+        if last is None:
+            return None
+        if before is None:
+            return last.copy()
+        step = last - before
+        rot = np.isfinite(self._lo)
+        step[rot] = np.mod(step[rot] + np.pi, 2 * np.pi) - np.pi
+        return self.limit(last + self.params.velocity_decay * step)
+
+    def solve(self, x0, image: kernel.Image, active, orient: Orient | None = None,
+              prior: np.ndarray | None = None) -> DenseResult:
+        t0 = time.perf_counter()
+        x = self.limit(x0)
+        active = np.ascontiguousarray(active, dtype=np.int32)
+        orient = check_orient(orient)
+        has_prior = prior is not None
+        prior = self._no_prior if prior is None else check_params(prior)
+        energy = kernel.solve(self.model.rig, self.surface, image, orient, prior, has_prior,
+                              self._lo, self._hi, self._wrap, self.terms, x, active,
+                              int(self.params.n_iter), float(self.params.damping), self.work,
+                              self._history)
+        return DenseResult(x, float(energy), float(self._history[0]),
+                           dict(zip(TERM_NAMES, self.work.terms.tolist())),
+                           self._history.copy(), (time.perf_counter() - t0) * 1e3)
+
+
+def _check(p: DenseParams) -> None:
+    if not isinstance(p, DenseParams):
+        raise EnergyError(f"dense settings must be a DenseParams, got {type(p).__name__}")
+    bad = [n for n in ("n_iter", "n_samples", "zbuf_scale", "normal_step")
+           if not (isinstance(getattr(p, n), int) and getattr(p, n) >= (0 if n == "n_iter" else 1))]
+    bad += [n for n in ("damping", "subset_cell", "normal_jump")
+            if not (math.isfinite(getattr(p, n)) and getattr(p, n) > 0)]
+    if not 0.0 <= p.velocity_decay <= 1.0:
+        bad.append("velocity_decay in [0, 1]")
+    w = p.weights
+    sigmas = ("sigma_model", "gate_model", "sigma_sil", "sigma_data", "gate_data",
+              "sigma_orient", "sigma_rot", "sigma_trans", "limit_margin", "visible_tol")
+    bad += [n for n in sigmas if not (math.isfinite(getattr(w, n)) and getattr(w, n) > 0)]
+    bad += [n for n in TERM_NAMES if not (math.isfinite(getattr(w, n)) and getattr(w, n) >= 0)]
+    if bad:
+        raise EnergyError(f"bad dense settings: {', '.join(bad)}")
