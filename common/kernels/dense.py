@@ -9,8 +9,11 @@ vertex that joint m below j carries, w_m M_m v0, by a_k × (M_m v0 - p_j), so
 
     ∂r/∂θ_k = Σ_{m below j} w_m a_k · ((M_m v0 - p_j) × g),   ∂r/∂t = dir_t · g.
 
-Each row goes into JᵀWJ and JᵀWr over the columns it touches (a sparse
-rank-1 update).  The IMU rows (an axis fixed in bone b, rotated by the
+With the twist of DOF k, ξ_k = (a_k, p_j × a_k), and ω = (v × g, g) this is
+ξ_k · ω for every DOF at or above the joints that skin the vertex, so the
+rows' share of JᵀWJ is summed as 6×6 blocks w ω ωᵀ per joint and spread over
+the DOFs once per build (:func:`add_row`); only a blended vertex's deeper
+joints get entries of their own.  The IMU rows (an axis fixed in bone b, rotated by the
 bone's global rotation, against the measured axis) have ∂d/∂θ_k = a_k × d;
 the temporal and limit rows are per parameter.  Terms are robust
 (Geman–McClure ρ(s) = s²/(1+s²) of the residual in units of its scale,
@@ -40,14 +43,22 @@ Terms = namedtuple("Terms", "model sigma_model gate_model silhouette sigma_sil d
                             "gate_data orient sigma_orient temporal sigma_rot sigma_trans "
                             "limits limit_margin visible_tol")
 
-# The body's constant surface data: rest normals f8[V,3] and the vertices whose
-# model -> data rows are evaluated, subset int32[M] (spread over the mesh).
-Surface = namedtuple("Surface", "normals0 subset")
+# The body's constant data: rest normals f8[V,3]; the vertices whose model -> data
+# rows are evaluated, subset int32[M] (spread over the mesh); per vertex its top
+# joint int32[V] (the deepest joint above all its skinning joints) and whether it
+# is rigid bool[V] (skinned to that joint alone); per joint its DOFs
+# (dof_start int32[J+1], dofs int32[P]; the root's translations first) and
+# is_trans bool[P].
+Surface = namedtuple("Surface", "normals0 subset top rigid dof_start dofs is_trans")
 
 # Scratch of one solve (common.tracker.dense.new_work sizes it).
+# The row log (row_vertex int32[R], row_g f8[R,3], row_rw f8[R,2] value and
+# weight, n_rows int64[1], rows past R counted, not logged) records the last build's
+# data rows (diagnostics and the reference tests).
 Work = namedtuple("Work", "pos rot axes mats verts normals facing visible zbuf vis_pts vis_idx "
-                          "origin dims start order cell_id jac touched mark stamp "
-                          "h b h_try b_try terms terms_try")
+                          "n_vis origin dims start order cell_id jac touched stamp twist omega_row "
+                          "omega joint_mark joint_list blocks block_b row_vertex row_g row_rw "
+                          "n_rows h b h_try b_try terms terms_try")
 
 # Indices of the per-term energies in Work.terms.
 E_MODEL, E_SIL, E_DATA, E_ORIENT, E_TEMPORAL, E_LIMITS = range(6)
@@ -64,11 +75,11 @@ def _rho(s2):
 
 @nb.njit(cache=True)
 def pose_surface(rig, surface, params, work):
-    """Pose ``params``: joints, DOF axes, skinning matrices, every vertex and its
-    normal (rest normals through the blended linear part, renormalised)."""
+    """Pose ``params``: joints, DOF axes, skinning matrices, and the subset's vertices
+    and normals (rest normals through the blended linear part, renormalised)."""
     pose_matrices(rig, params, work.pos, work.rot, work.axes, work.mats)
     verts, w_idx, w_val, mats, n0 = rig.verts, rig.w_idx, rig.w_val, work.mats, surface.normals0
-    for i in range(verts.shape[0]):
+    for i in surface.subset:
         x, y, z = verts[i, 0], verts[i, 1], verts[i, 2]
         a, b, c = n0[i, 0], n0[i, 1], n0[i, 2]
         ox = oy = oz = nx = ny = nz = 0.0
@@ -77,13 +88,12 @@ def pose_surface(rig, surface, params, work):
             if w == 0.0:
                 continue
             j = w_idx[i, k]
-            m = mats[j]
-            ox += w * (m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3])
-            oy += w * (m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + m[1, 3])
-            oz += w * (m[2, 0] * x + m[2, 1] * y + m[2, 2] * z + m[2, 3])
-            nx += w * (m[0, 0] * a + m[0, 1] * b + m[0, 2] * c)
-            ny += w * (m[1, 0] * a + m[1, 1] * b + m[1, 2] * c)
-            nz += w * (m[2, 0] * a + m[2, 1] * b + m[2, 2] * c)
+            ox += w * (mats[j, 0, 0] * x + mats[j, 0, 1] * y + mats[j, 0, 2] * z + mats[j, 0, 3])
+            oy += w * (mats[j, 1, 0] * x + mats[j, 1, 1] * y + mats[j, 1, 2] * z + mats[j, 1, 3])
+            oz += w * (mats[j, 2, 0] * x + mats[j, 2, 1] * y + mats[j, 2, 2] * z + mats[j, 2, 3])
+            nx += w * (mats[j, 0, 0] * a + mats[j, 0, 1] * b + mats[j, 0, 2] * c)
+            ny += w * (mats[j, 1, 0] * a + mats[j, 1, 1] * b + mats[j, 1, 2] * c)
+            nz += w * (mats[j, 2, 0] * a + mats[j, 2, 1] * b + mats[j, 2, 2] * c)
         work.verts[i, 0], work.verts[i, 1], work.verts[i, 2] = ox, oy, oz
         norm = math.sqrt(nx * nx + ny * ny + nz * nz)
         if norm > 0.0:
@@ -92,8 +102,8 @@ def pose_surface(rig, surface, params, work):
 
 
 @nb.njit(cache=True)
-def splat_visibility(verts, normals, fx, fy, cx, cy, tol, zbuf, facing, visible):
-    """Which vertices the camera sees in the current pose.
+def splat_visibility(subset, verts, normals, fx, fy, cx, cy, tol, zbuf, facing, visible):
+    """Which vertices of ``subset`` the camera sees in the current pose.
 
     A vertex faces the camera when its normal points against its viewing
     ray; the facing vertices are splatted into zbuf f8[h,w] (a z-buffer at
@@ -103,7 +113,7 @@ def splat_visibility(verts, normals, fx, fy, cx, cy, tol, zbuf, facing, visible)
     """
     h, w = zbuf.shape
     zbuf[:] = np.inf
-    for i in range(verts.shape[0]):
+    for i in subset:
         x, y, z = verts[i, 0], verts[i, 1], verts[i, 2]
         f = z > 0.0 and normals[i, 0] * x + normals[i, 1] * y + normals[i, 2] * z < 0.0
         facing[i] = f
@@ -112,7 +122,7 @@ def splat_visibility(verts, normals, fx, fy, cx, cy, tol, zbuf, facing, visible)
             if u >= 0 and z < zbuf[v, u]:
                 zbuf[v, u] = z
     count = 0
-    for i in range(verts.shape[0]):
+    for i in subset:
         seen = False
         if facing[i]:
             u, v = _cell(verts[i, 0], verts[i, 1], verts[i, 2], fx, fy, cx, cy, zbuf.shape)
@@ -135,58 +145,123 @@ def _cell(x, y, z, fx, fy, cx, cy, shape):
     return -1, -1
 
 
+@nb.njit(cache=True)
+def twists(rig, surface, work):
+    """Per DOF its twist (a, p × a) (a rotation about axis a through p) or (0, dir)
+    (a translation), so a row's Jacobian entry is twist · (v × g, g)."""
+    tw = work.twist
+    for j in range(rig.parents.shape[0]):
+        px, py, pz = work.pos[j, 0], work.pos[j, 1], work.pos[j, 2]
+        for s in range(surface.dof_start[j], surface.dof_start[j + 1]):
+            c = surface.dofs[s]
+            ax, ay, az = work.axes[c, 0], work.axes[c, 1], work.axes[c, 2]
+            if surface.is_trans[c]:
+                tw[c, 0] = tw[c, 1] = tw[c, 2] = 0.0
+                tw[c, 3], tw[c, 4], tw[c, 5] = ax, ay, az
+            else:
+                tw[c, 0], tw[c, 1], tw[c, 2] = ax, ay, az
+                tw[c, 3] = py * az - pz * ay
+                tw[c, 4] = pz * ax - px * az
+                tw[c, 5] = px * ay - py * ax
+
+
 @nb.njit(cache=True, inline="always")
-def point_jacobian(parents, col_start, cols, trans, verts, w_idx, w_val, mats, pos, axes, i,
-                   g0, g1, g2, jac, touched, mark, stamp):
-    """jac[c] = ∂(g · v_i)/∂θ_c for every column c the vertex depends on, listed in
-    touched[:n]; returns n.  mark int64[P] / stamp: columns seen in this row."""
-    n = 0
-    for c in trans:
-        jac[c] = axes[c, 0] * g0 + axes[c, 1] * g1 + axes[c, 2] * g2
-        mark[c] = stamp
-        touched[n] = c
-        n += 1
+def _dot6(tw, c, o):
+    return (tw[c, 0] * o[0] + tw[c, 1] * o[1] + tw[c, 2] * o[2] + tw[c, 3] * o[3]
+            + tw[c, 4] * o[4] + tw[c, 5] * o[5])
+
+
+@nb.njit(cache=True, inline="always")
+def add_row(rig, surface, work, i, g0, g1, g2, r, weight, h, b):
+    """One row r = g · v_i - c (value r, weight w) into the normal equations.
+
+    With ω = (v × g, g) every DOF of a joint at or above the vertex's top
+    joint (the deepest joint above all its skinning joints) has the entry
+    twist · ω; those rows' share of JᵀWJ is twistᵀ (w ω ωᵀ) twist, summed per
+    top joint here and spread over the DOFs once per build
+    (:func:`_spread_blocks`).  The DOFs of joints below the top (a blended
+    vertex's deeper skinning joints) carry only part of the vertex: their
+    entries and products are added explicitly.
+    """
+    n_rows = work.n_rows[0]
+    if n_rows < work.row_vertex.shape[0]:
+        work.row_vertex[n_rows] = i
+        work.row_g[n_rows, 0], work.row_g[n_rows, 1], work.row_g[n_rows, 2] = g0, g1, g2
+        work.row_rw[n_rows, 0], work.row_rw[n_rows, 1] = r, weight
+    work.n_rows[0] = n_rows + 1
+    x, y, z = work.verts[i, 0], work.verts[i, 1], work.verts[i, 2]
+    o = work.omega_row
+    o[0], o[1], o[2] = y * g2 - z * g1, z * g0 - x * g2, x * g1 - y * g0
+    o[3], o[4], o[5] = g0, g1, g2
+    top = surface.top[i]
+    for a in range(6):
+        wa = weight * o[a]
+        work.block_b[top, a] += wa * r
+        for c in range(6):
+            work.blocks[top, a, c] += wa * o[c]
+    if not surface.rigid[i]:
+        _partial_rows(rig, surface, work, i, top, g0, g1, g2, r, weight, h, b)
+
+
+@nb.njit(cache=True, inline="always")
+def _partial_rows(rig, surface, work, i, top, g0, g1, g2, r, weight, h, b):
+    work.stamp[0] += 1
+    stamp = work.stamp[0]
+    omega, mark, plist = work.omega, work.joint_mark, work.joint_list
+    verts, mats = rig.verts, work.mats
     x, y, z = verts[i, 0], verts[i, 1], verts[i, 2]
-    for k in range(w_idx.shape[1]):
-        w = w_val[i, k]
-        if w == 0.0:
+    n_joints = 0
+    for k in range(rig.w_idx.shape[1]):
+        w = rig.w_val[i, k]
+        m = rig.w_idx[i, k]
+        if w == 0.0 or m == top:
             continue
-        m = w_idx[i, k]
         ux = mats[m, 0, 0] * x + mats[m, 0, 1] * y + mats[m, 0, 2] * z + mats[m, 0, 3]
         uy = mats[m, 1, 0] * x + mats[m, 1, 1] * y + mats[m, 1, 2] * z + mats[m, 1, 3]
         uz = mats[m, 2, 0] * x + mats[m, 2, 1] * y + mats[m, 2, 2] * z + mats[m, 2, 3]
         a = m
-        while a >= 0:
-            if col_start[a] < col_start[a + 1]:
-                # (u - p_a) × g
-                dx, dy, dz = ux - pos[a, 0], uy - pos[a, 1], uz - pos[a, 2]
-                qx = dy * g2 - dz * g1
-                qy = dz * g0 - dx * g2
-                qz = dx * g1 - dy * g0
-                for s in range(col_start[a], col_start[a + 1]):
-                    c = cols[s]
-                    val = w * (axes[c, 0] * qx + axes[c, 1] * qy + axes[c, 2] * qz)
-                    if mark[c] != stamp:
-                        mark[c] = stamp
-                        jac[c] = val
-                        touched[n] = c
-                        n += 1
-                    else:
-                        jac[c] += val
-            a = parents[a]
-    return n
-
-
-@nb.njit(cache=True, inline="always")
-def _add_row(jac, touched, n, r, weight, h, b):
-    """JᵀWJ and JᵀWr of one row into h (either triangle; see _symmetrise) and b."""
+        while a != top:
+            if mark[a] != stamp:
+                mark[a] = stamp
+                for e in range(6):
+                    omega[a, e] = 0.0
+                plist[n_joints] = a
+                n_joints += 1
+            omega[a, 0] += w * (uy * g2 - uz * g1)
+            omega[a, 1] += w * (uz * g0 - ux * g2)
+            omega[a, 2] += w * (ux * g1 - uy * g0)
+            omega[a, 3] += w * g0
+            omega[a, 4] += w * g1
+            omega[a, 5] += w * g2
+            a = rig.parents[a]
+    jac, touched, tw = work.jac, work.touched, work.twist
+    n = 0
+    for p in range(n_joints):
+        a = plist[p]
+        for s in range(surface.dof_start[a], surface.dof_start[a + 1]):
+            c = surface.dofs[s]
+            jac[c] = (tw[c, 0] * omega[a, 0] + tw[c, 1] * omega[a, 1] + tw[c, 2] * omega[a, 2]
+                      + tw[c, 3] * omega[a, 3] + tw[c, 4] * omega[a, 4] + tw[c, 5] * omega[a, 5])
+            touched[n] = c
+            n += 1
+    if n == 0:
+        return
+    n_all = n
+    a = top
+    while a >= 0:
+        for s in range(surface.dof_start[a], surface.dof_start[a + 1]):
+            c = surface.dofs[s]
+            jac[c] = _dot6(tw, c, work.omega_row)
+            touched[n_all] = c
+            n_all += 1
+        a = rig.parents[a]
     for p in range(n):
-        a = touched[p]
-        wa = weight * jac[a]
-        b[a] += wa * r
-        for q in range(p, n):
+        k = touched[p]
+        wk = weight * jac[k]
+        b[k] += wk * r
+        for q in range(p, n_all):
             c = touched[q]
-            h[a, c] += wa * jac[c]
+            h[k, c] += wk * jac[c]
 
 
 @nb.njit(cache=True)
@@ -198,6 +273,37 @@ def _symmetrise(h):
             s = h[a, c] + h[c, a]
             h[a, c] = s
             h[c, a] = s
+
+
+@nb.njit(cache=True)
+def _spread_blocks(rig, surface, work, h, b):
+    """The per-top-joint sums of the rows' w ω ωᵀ (and w r ω) summed over subtrees,
+    then H_kl += twist_kᵀ S_j twist_l for DOF l of joint j and DOF k of j or above."""
+    blocks, block_b, tw = work.blocks, work.block_b, work.twist
+    for j in range(rig.parents.shape[0] - 1, 0, -1):
+        p = rig.parents[j]
+        for a in range(6):
+            block_b[p, a] += block_b[j, a]
+            for c in range(6):
+                blocks[p, a, c] += blocks[j, a, c]
+    s_tw = np.empty(6)
+    for j in range(rig.parents.shape[0]):
+        for sl in range(surface.dof_start[j], surface.dof_start[j + 1]):
+            l = surface.dofs[sl]
+            b[l] += (tw[l, 0] * block_b[j, 0] + tw[l, 1] * block_b[j, 1] + tw[l, 2] * block_b[j, 2]
+                     + tw[l, 3] * block_b[j, 3] + tw[l, 4] * block_b[j, 4]
+                     + tw[l, 5] * block_b[j, 5])
+            for a in range(6):
+                s_tw[a] = 0.0
+                for c in range(6):
+                    s_tw[a] += blocks[j, a, c] * tw[l, c]
+            i = j
+            while i >= 0:
+                stop = sl + 1 if i == j else surface.dof_start[i + 1]
+                for sk in range(surface.dof_start[i], stop):
+                    k = surface.dofs[sk]
+                    h[k, l] += _dot6(tw, k, s_tw)
+                i = rig.parents[i]
 
 
 @nb.njit(cache=True)
@@ -213,15 +319,20 @@ def build(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, pa
     lo/hi/wrap the parameter limits.
     """
     pose_surface(rig, surface, params, work)
+    twists(rig, surface, work)
     h[:] = 0.0
     b[:] = 0.0
     energies[:] = 0.0
-    splat_visibility(work.verts, work.normals, image.fx, image.fy, image.cx, image.cy,
+    work.blocks[:] = 0.0
+    work.block_b[:] = 0.0
+    work.n_rows[0] = 0
+    splat_visibility(surface.subset, work.verts, work.normals, image.fx, image.fy, image.cx, image.cy,
                      terms.visible_tol, work.zbuf, work.facing, work.visible)
     _model_terms(rig, surface, image, terms, work, h, b, energies)
-    _data_term(rig, image, terms, work, h, b, energies)
+    _data_term(rig, surface, image, terms, work, h, b, energies)
     if orient.joints.shape[0] > 0 and terms.orient > 0.0:
         energies[E_ORIENT] = _orient_term(rig, orient, terms, work, h, b)
+    _spread_blocks(rig, surface, work, h, b)
     _prior_terms(params, prior, has_prior, lo, hi, wrap, terms, h, b, energies)
     _symmetrise(h)
     return energies.sum()
@@ -243,7 +354,6 @@ def _model_terms(rig, surface, image, terms, work, h, b, energies):
     w_sil = terms.silhouette / (n_vis * terms.sigma_sil ** 2)
     e_model = 0.0
     e_sil = 0.0
-    jac, touched, mark = work.jac, work.touched, work.mark
     fx, fy, cx, cy = image.fx, image.fy, image.cx, image.cy
     for s in range(surface.subset.shape[0]):
         i = surface.subset[s]
@@ -254,19 +364,15 @@ def _model_terms(rig, surface, image, terms, work, h, b, energies):
         v = int(math.floor(cy - fy * y / z + 0.5))
         inside = 0 <= u < ww and 0 <= v < hh
         if inside and image.mask[v, u]:
-            p = image.points[v, u]
-            if abs(z - p[2]) > terms.gate_model:
+            if abs(z - image.points[v, u, 2]) > terms.gate_model:
                 e_model += 1.0   # an occluder, or a part the data do not show here
                 continue
-            g = image.normals[v, u]
-            r = g[0] * (x - p[0]) + g[1] * (y - p[1]) + g[2] * (z - p[2])
+            g0, g1, g2 = image.normals[v, u, 0], image.normals[v, u, 1], image.normals[v, u, 2]
+            r = g0 * (x - image.points[v, u, 0]) + g1 * (y - image.points[v, u, 1]) \
+                + g2 * (z - image.points[v, u, 2])
             rho, rw = _rho(r * r / terms.sigma_model ** 2)
             e_model += rho
-            work.stamp[0] += 1
-            n = point_jacobian(rig.parents, rig.col_start, rig.cols, rig.trans, rig.verts,
-                               rig.w_idx, rig.w_val, work.mats, work.pos, work.axes, i,
-                               g[0], g[1], g[2], jac, touched, mark, work.stamp[0])
-            _add_row(jac, touched, n, r, w_model * rw, h, b)
+            add_row(rig, surface, work, i, g0, g1, g2, r, w_model * rw, h, b)
             continue
         nv = image.near_v[min(max(v, 0), hh - 1), min(max(u, 0), ww - 1)]
         nu = image.near_u[min(max(v, 0), hh - 1), min(max(u, 0), ww - 1)]
@@ -281,60 +387,65 @@ def _model_terms(rig, surface, image, terms, work, h, b, energies):
         rv = y + gv * z
         rho, rw = _rho((ru * ru + rv * rv) / terms.sigma_sil ** 2)
         e_sil += rho
-        work.stamp[0] += 1
-        n = point_jacobian(rig.parents, rig.col_start, rig.cols, rig.trans, rig.verts, rig.w_idx,
-                           rig.w_val, work.mats, work.pos, work.axes, i, 1.0, 0.0, gu, jac,
-                           touched, mark, work.stamp[0])
-        _add_row(jac, touched, n, ru, w_sil * rw, h, b)
-        work.stamp[0] += 1
-        n = point_jacobian(rig.parents, rig.col_start, rig.cols, rig.trans, rig.verts, rig.w_idx,
-                           rig.w_val, work.mats, work.pos, work.axes, i, 0.0, 1.0, gv, jac,
-                           touched, mark, work.stamp[0])
-        _add_row(jac, touched, n, rv, w_sil * rw, h, b)
+        add_row(rig, surface, work, i, 1.0, 0.0, gu, ru, w_sil * rw, h, b)
+        add_row(rig, surface, work, i, 0.0, 1.0, gv, rv, w_sil * rw, h, b)
     energies[E_MODEL] = terms.model * e_model / n_vis
     energies[E_SIL] = terms.silhouette * e_sil / n_vis
 
 
 @nb.njit(cache=True)
-def _data_term(rig, image, terms, work, h, b, energies):
+def _data_term(rig, surface, image, terms, work, h, b, energies):
     """Data -> model: each sample to its nearest visible vertex, point-to-plane on the
     model's normal there, gated by the distance."""
     n_samples = image.samples.shape[0]
     if n_samples == 0 or terms.data == 0.0:
         return
-    n = 0
-    for i in range(work.verts.shape[0]):
-        if work.visible[i]:
-            work.vis_pts[n] = work.verts[i]
-            work.vis_idx[n] = i
-            n += 1
-    pts = work.vis_pts[:n]
     weight = terms.data / (n_samples * terms.sigma_data ** 2)
-    if n == 0:
-        energies[E_DATA] = terms.data
-        return
-    cell = grid_layout(pts, 0.04, MAX_GRID_CELLS, work.origin, work.dims)
-    grid_fill(pts, work.origin, cell, work.dims, work.start, work.order, work.cell_id)
+    verts, visible = work.verts, work.visible
+    have_grid = False
+    cell = 0.0
     e = 0.0
-    jac, touched, mark = work.jac, work.touched, work.mark
     gate2 = terms.gate_data ** 2
+    samples, normals = image.samples, work.normals
+    q = np.empty(3)
     for s in range(n_samples):
-        p = image.samples[s]
-        k, d2 = grid_nearest(pts, work.origin, work.dims, cell, work.start, work.order, p, -1)
-        if d2 > gate2:
+        q[0], q[1], q[2] = samples[s, 0], samples[s, 1], samples[s, 2]
+        if not have_grid:
+            cell = _visible_grid(surface.subset, verts, visible, work)
+            have_grid = True
+        k, _ = grid_nearest(work.vis_pts[:work.n_vis[0]], work.origin, work.dims, cell,
+                            work.start, work.order, q, -1)
+        i = work.vis_idx[k] if k >= 0 else -1
+        if i < 0:
             e += 1.0
             continue
-        i = work.vis_idx[k]
-        g = work.normals[i]
-        r = g[0] * (pts[k, 0] - p[0]) + g[1] * (pts[k, 1] - p[1]) + g[2] * (pts[k, 2] - p[2])
+        dx, dy, dz = verts[i, 0] - q[0], verts[i, 1] - q[1], verts[i, 2] - q[2]
+        if dx * dx + dy * dy + dz * dz > gate2:
+            e += 1.0
+            continue
+        g0, g1, g2 = normals[i, 0], normals[i, 1], normals[i, 2]
+        r = g0 * dx + g1 * dy + g2 * dz
         rho, rw = _rho(r * r / terms.sigma_data ** 2)
         e += rho
-        work.stamp[0] += 1
-        m = point_jacobian(rig.parents, rig.col_start, rig.cols, rig.trans, rig.verts, rig.w_idx,
-                           rig.w_val, work.mats, work.pos, work.axes, i, g[0], g[1], g[2], jac,
-                           touched, mark, work.stamp[0])
-        _add_row(jac, touched, m, r, weight * rw, h, b)
+        add_row(rig, surface, work, i, g0, g1, g2, r, weight * rw, h, b)
     energies[E_DATA] = terms.data * e / n_samples
+
+
+@nb.njit(cache=True)
+def _visible_grid(subset, verts, visible, work):
+    """The visible vertices in a grid (work.vis_pts/vis_idx/n_vis); returns its cell."""
+    n = 0
+    vis_pts = work.vis_pts
+    for i in subset:
+        if visible[i]:
+            vis_pts[n, 0], vis_pts[n, 1], vis_pts[n, 2] = verts[i, 0], verts[i, 1], verts[i, 2]
+            work.vis_idx[n] = i
+            n += 1
+    work.n_vis[0] = n
+    pts = vis_pts[:n]
+    cell = grid_layout(pts, 0.04, MAX_GRID_CELLS, work.origin, work.dims)
+    grid_fill(pts, work.origin, cell, work.dims, work.start, work.order, work.cell_id)
+    return cell
 
 
 @nb.njit(cache=True)

@@ -115,20 +115,62 @@ def spread_subset(verts: np.ndarray, cell: float) -> np.ndarray:
     return np.sort(first).astype(np.int32)
 
 
-def new_work(model: PoseModel, intr: Intrinsics, zbuf_scale: int) -> kernel.Work:
+def surface_of(model: PoseModel, subset_cell: float) -> kernel.Surface:
+    """The constant per-vertex and per-joint data of the dense rows for ``model``."""
+    rig, mesh = model.rig, model.fitted.model
+    parents = rig.parents
+    depth = np.zeros(len(parents), np.int64)
+    for j in range(1, len(parents)):
+        depth[j] = depth[parents[j]] + 1
+    top = np.empty(len(rig.verts), np.int32)
+    rigid = np.empty(len(rig.verts), np.bool_)
+    for i, (idx, w) in enumerate(zip(rig.w_idx, rig.w_val)):
+        joints = set(idx[w > 0].tolist())
+        t = joints.pop()
+        for j in joints:
+            t = _common_ancestor(parents, depth, t, j)
+        top[i] = t
+        rigid[i] = bool(np.all(idx[w > 0] == t))
+    per_joint = [list(rig.trans) if j == 0 else [] for j in range(len(parents))]
+    for j in range(len(parents)):
+        per_joint[j] += rig.cols[rig.col_start[j]:rig.col_start[j + 1]].tolist()
+    dof_start = np.concatenate([[0], np.cumsum([len(d) for d in per_joint])]).astype(np.int32)
+    is_trans = np.zeros(N_PARAMS, np.bool_)
+    is_trans[rig.trans] = True
+    return kernel.Surface(rest_normals(mesh.verts, mesh.tris), spread_subset(mesh.verts,
+                                                                             subset_cell),
+                          top, rigid, dof_start, np.concatenate(per_joint).astype(np.int32),
+                          is_trans)
+
+
+def _common_ancestor(parents, depth, a: int, b: int) -> int:
+    while depth[a] > depth[b]:
+        a = parents[a]
+    while depth[b] > depth[a]:
+        b = parents[b]
+    while a != b:
+        a, b = parents[a], parents[b]
+    return int(a)
+
+
+def new_work(model: PoseModel, intr: Intrinsics, params: DenseParams) -> kernel.Work:
     rig = model.rig
     nj, nv, p = len(rig.parents), len(rig.verts), N_PARAMS
-    zh, zw = -(-intr.height // zbuf_scale), -(-intr.width // zbuf_scale)
+    zh, zw = -(-intr.height // params.zbuf_scale), -(-intr.width // params.zbuf_scale)
+    n_log = 2 * nv + 4 * params.n_samples
     return kernel.Work(
         pos=np.empty((nj, 3)), rot=np.empty((nj, 4)), axes=np.empty((p, 3)),
         mats=np.empty((nj, 3, 4)), verts=np.empty((nv, 3)), normals=np.empty((nv, 3)),
         facing=np.empty(nv, np.bool_), visible=np.empty(nv, np.bool_),
         zbuf=np.empty((zh, zw)), vis_pts=np.empty((nv, 3)), vis_idx=np.empty(nv, np.int32),
-        origin=np.empty(3), dims=np.empty(3, np.int64),
+        n_vis=np.zeros(1, np.int64), origin=np.empty(3), dims=np.empty(3, np.int64),
         start=np.empty(kernel.MAX_GRID_CELLS + 1, np.int32), order=np.empty(nv, np.int32),
         cell_id=np.empty(nv, np.int32), jac=np.empty(p), touched=np.empty(p, np.int32),
-        mark=np.zeros(p, np.int64), stamp=np.zeros(1, np.int64),
-        h=np.empty((p, p)), b=np.empty(p), h_try=np.empty((p, p)), b_try=np.empty(p),
+        stamp=np.zeros(1, np.int64), twist=np.empty((p, 6)), omega_row=np.empty(6),
+        omega=np.empty((nj, 6)), joint_mark=np.zeros(nj, np.int64),
+        joint_list=np.empty(nj, np.int32), blocks=np.empty((nj, 6, 6)), block_b=np.empty((nj, 6)),
+        row_vertex=np.empty(n_log, np.int32), row_g=np.empty((n_log, 3)),
+        row_rw=np.empty((n_log, 2)), n_rows=np.zeros(1, np.int64), h=np.empty((p, p)), b=np.empty(p), h_try=np.empty((p, p)), b_try=np.empty(p),
         terms=np.empty(kernel.N_TERMS), terms_try=np.empty(kernel.N_TERMS))
 
 
@@ -182,11 +224,9 @@ class DenseSolver:
         _check(params)
         self.model = model
         self.params = params
-        fitted = model.fitted.model
-        self.surface = kernel.Surface(rest_normals(fitted.verts, fitted.tris),
-                                      spread_subset(fitted.verts, params.subset_cell))
+        self.surface = surface_of(model, params.subset_cell)
         self.terms = kernel.Terms(*(float(v) for v in astuple(params.weights)))
-        self.work = new_work(model, intr, params.zbuf_scale)
+        self.work = new_work(model, intr, params)
         self._lo = np.ascontiguousarray(LIMITS[:, 0])
         self._hi = np.ascontiguousarray(LIMITS[:, 1])
         self._wrap = np.isfinite(self._lo) & (self._hi - self._lo >= 2 * np.pi - 1e-9)
@@ -211,8 +251,11 @@ class DenseSolver:
         return self.limit(last + self.params.velocity_decay * step)
 
     def solve(self, x0, image: kernel.Image, active, orient: Orient | None = None,
-              prior: np.ndarray | None = None) -> DenseResult:
+              prior: np.ndarray | None = None, n_iter: int | None = None) -> DenseResult:
+        """Optimise from ``x0`` over the parameter indices ``active`` (``n_iter``
+        iterations, default the settings'; 0 only scores ``x0``)."""
         t0 = time.perf_counter()
+        n_iter = self.params.n_iter if n_iter is None else n_iter
         x = self.limit(x0)
         active = np.ascontiguousarray(active, dtype=np.int32)
         orient = check_orient(orient)
@@ -220,11 +263,11 @@ class DenseSolver:
         prior = self._no_prior if prior is None else check_params(prior)
         energy = kernel.solve(self.model.rig, self.surface, image, orient, prior, has_prior,
                               self._lo, self._hi, self._wrap, self.terms, x, active,
-                              int(self.params.n_iter), float(self.params.damping), self.work,
+                              int(n_iter), float(self.params.damping), self.work,
                               self._history)
         return DenseResult(x, float(energy), float(self._history[0]),
                            dict(zip(TERM_NAMES, self.work.terms.tolist())),
-                           self._history.copy(), (time.perf_counter() - t0) * 1e3)
+                           self._history[:n_iter + 1].copy(), (time.perf_counter() - t0) * 1e3)
 
 
 def _check(p: DenseParams) -> None:
