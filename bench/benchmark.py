@@ -63,13 +63,15 @@ def fusepose(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "services.cli", *args], check=True)
 
 
-def make_recordings(out: Path, data: str | None) -> list[Path]:
+def make_recordings(out: Path, data: str | None, depth_noise: float = 1.0) -> list[Path]:
     recs = []
     for name, clip, start, seconds, _ in SEQUENCES:
         rec = out / "recordings" / f"{name}.rec"
         if not rec.exists():
             rec.parent.mkdir(parents=True, exist_ok=True)
             extra = ["--data", data] if data else []
+            if depth_noise != 1.0:
+                extra += ["--depth-noise", str(depth_noise)]
             fusepose("synth", clip, "-o", str(rec), "--seed", str(SEED), "--start",
                      str(max(start, 1 / 120)), "--seconds", str(seconds), *extra)
         recs.append(rec)
@@ -118,9 +120,11 @@ def main() -> None:
     ap.add_argument("--protocol", choices=("holdout", "paper"), default="holdout",
                     help="which database the variants track with (module doc)")
     ap.add_argument("--groups", action="store_true", help="print the turned shares and stop")
+    ap.add_argument("--depth-noise", type=float, default=1.0, metavar="FACTOR",
+                    help="synthesise with the depth noise scaled (give its own --out)")
     args = ap.parse_args()
     out = Path(args.out)
-    recs = make_recordings(out, args.data)
+    recs = make_recordings(out, args.data, args.depth_noise)
     if args.groups:
         for rec in recs:
             print(f"{rec.stem:<14} {turned_share(rec):.2f} of frames > {TURNED_DEG:.0f}° off frontal")

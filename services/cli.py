@@ -43,6 +43,9 @@ def _build_parser(command: str | None = None) -> argparse.ArgumentParser:
                    help="actor body shape: average (default), slim, heavy, muscular, female, "
                         "male, or MakeHuman macro values gender, age, muscle, weight, "
                         "proportions (0-1; age 0.5-1), e.g. heavy,gender=1")
+    p.add_argument("--depth-noise", type=float, default=1.0, metavar="FACTOR",
+                   help="scale the depth sensor's disparity noise (default: 1, the Kinect v1 "
+                        "model's; 2 doubles it)")
     _add_data(p)
 
     p = sub.add_parser("info", help="streams, rates, duration and gaps of a recording")

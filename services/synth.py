@@ -22,7 +22,7 @@ def main(args: argparse.Namespace) -> int:
         report = synthesize(config.resolve_bvh(args.bvh, data), Path(args.output), data=data,
                             seed=args.seed, start=args.start, seconds=args.seconds,
                             fps=args.fps, preview=Path(args.preview) if args.preview else None,
-                            shape=shape)
+                            shape=shape, depth_noise=args.depth_noise)
     except (SynthError, SensorModelError) as exc:
         print(f"fusepose synth: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,270 @@
+"""The dense generative stage (variant ``dense``): its image kernels against slow
+references, its Jacobians against finite differences, its step against a dense numpy
+solve, and a held-out real clip tracked end to end."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from common import config, quat
+from common.kernels import dense as kernel
+from common.kernels.depth_image import depth_normals, feature_transform
+from common.render import new_result, render_into
+from common.sensors import IMU_NAMES, virtual_sensors
+from common.sim.synthesis import synthesize
+from common.body import BodyModel
+from common.skeleton import EVAL_INDEX, JOINTS, N_PARAMS, Skeleton
+from common.tracker.database import PoseDatabase
+from common.tracker.dense import DenseImage, DenseParams, DenseSolver, DenseWeights
+from common.tracker.energy import NO_ORIENTATION, EnergyError, PoseModel, orientation_targets
+from common.wire import schema
+from common.wire.recording import RecordingReader
+from common.tracker.pipeline import TrackerSettings
+from mocap_scene import posed_truth
+from stack import STACK_DB_CLIPS
+from test_hdbi import track
+
+ALL = np.arange(N_PARAMS, dtype=np.int32)
+OFF = dict(model=0.0, silhouette=0.0, data=0.0, orient=0.0, temporal=0.0, limits=0.0)
+
+
+# ------------------------------------------------------------------ image kernels
+
+def ft(mask):
+    h, w = mask.shape
+    near_v, near_u = np.empty((h, w), np.int32), np.empty((h, w), np.int32)
+    n = max(h, w)
+    feature_transform(mask, near_v, near_u, np.empty((h, w), np.int32), np.empty(n, np.int32),
+                      np.empty(n + 1), np.empty(n))
+    return near_v, near_u
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_feature_transform_matches_scipy(seed):
+    rng = np.random.default_rng(seed)
+    mask = ndimage.binary_dilation(rng.random((57, 83)) < 0.01, iterations=int(rng.integers(0, 4)))
+    near_v, near_u = ft(mask)
+    dist = ndimage.distance_transform_edt(~mask)
+    v, u = np.mgrid[0:57, 0:83]
+    assert mask[near_v, near_u].all()
+    np.testing.assert_allclose(np.hypot(v - near_v, u - near_u), dist, atol=1e-12)
+
+
+def test_feature_transform_of_an_empty_and_a_full_mask():
+    near_v, near_u = ft(np.zeros((5, 7), bool))
+    assert (near_v == -1).all() and (near_u == -1).all()
+    near_v, near_u = ft(np.ones((5, 7), bool))
+    v, u = np.mgrid[0:5, 0:7]
+    assert (near_v == v).all() and (near_u == u).all()
+
+
+def normals_reference(points, mask, step, jump):
+    """The same rule, one pixel at a time in numpy."""
+    h, w = mask.shape
+    out = np.zeros((h, w, 3))
+    for v, u in zip(*np.nonzero(mask)):
+        p = points[v, u]
+
+        def tangent(dv, du):
+            ok = [0 <= v + s * dv < h and 0 <= u + s * du < w and mask[v + s * dv, u + s * du]
+                  and abs(points[v + s * dv, u + s * du, 2] - p[2]) <= jump
+                  for s in (step, -step)]
+            if not any(ok):
+                return None
+            a = points[v + step * dv, u + step * du] if ok[0] else p
+            b = points[v - step * dv, u - step * du] if ok[1] else p
+            return a - b
+        tu, tv = tangent(0, 1), tangent(1, 0)
+        n = np.cross(tu, tv) if tu is not None and tv is not None else np.zeros(3)
+        if np.linalg.norm(n) == 0:
+            n = -p
+        n = n / np.linalg.norm(n)
+        out[v, u] = -n if n @ p > 0 else n
+    return out
+
+
+def test_depth_normals_match_the_reference_and_a_plane():
+    rig, pose, truth = posed_truth("cmu_daz/13/13_18.bvh.gz")
+    image, mask = rendered(rig, pose, truth)
+    got = np.empty_like(image)
+    depth_normals(image, mask, 2, 0.05, got)
+    np.testing.assert_allclose(got, normals_reference(image, mask, 2, 0.05), atol=1e-12)
+    # A plane tilted 30° about the vertical: every normal is the plane's.
+    intr = rig.intr
+    n = np.array([np.sin(np.radians(30)), 0.0, -np.cos(np.radians(30))])
+    rays = intr.back_project(np.ones((intr.height, intr.width)))
+    plane = rays * ((2.5 * n[2]) / (rays @ n))[..., None]   # through (0, 0, 2.5 m)
+    depth_normals(plane, np.ones(plane.shape[:2], bool), 2, 0.05, got)
+    np.testing.assert_allclose(got.reshape(-1, 3), np.broadcast_to(n, (plane[..., 0].size, 3)),
+                               atol=1e-9)
+
+
+# ------------------------------------------------------------------ Jacobians and the step
+
+def rendered(rig, pose, params):
+    """The tracker mesh in pose ``params`` as the camera sees it: points (H, W, 3), mask."""
+    out = render_into(new_result(rig.intr), pose.skin(params), rig.body.model.tris.astype(np.int32),
+                      rig.intr)
+    mask = out.depth > 0
+    return np.ascontiguousarray(rig.intr.back_project(out.depth)), mask
+
+
+@dataclasses.dataclass
+class Scene:
+    rig: object
+    pose: object
+    truth: np.ndarray
+    image: kernel.Image
+    start: np.ndarray
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rig, pose, truth = posed_truth("cmu_daz/13/13_18.bvh.gz")   # boxing
+    points, mask = rendered(rig, pose, truth)
+    dense = DenseImage(rig.intr)
+    pixels = np.flatnonzero(mask.reshape(-1)).astype(np.int32)
+    image = dense.observe(mask, points.reshape(-1, 3)[pixels], pixels)
+    rng = np.random.default_rng(5)
+    start = truth.copy()
+    start[:3] += [0.03, -0.02, 0.04]
+    start[6:] += rng.normal(0, 0.08, N_PARAMS - 6)
+    return Scene(rig, pose, truth, image, start)
+
+
+def solver_with(scene, **weights):
+    return DenseSolver(scene.pose, scene.rig.intr,
+                       DenseParams(weights=DenseWeights(**{**OFF, **weights})))
+
+
+def built(solver, x, image, orient=None, prior=None):
+    s, w = solver, solver.work
+    orient = orient if orient is not None else NO_ORIENTATION
+    has_prior = prior is not None
+    energy = kernel.build(s.model.rig, s.surface, image, orient,
+                          prior if has_prior else np.zeros(N_PARAMS), has_prior, s._lo, s._hi,
+                          s._wrap, s.terms, s.limit(x), w, w.h, w.b, w.terms)
+    return energy, w.h.copy(), w.b.copy()
+
+
+def fd_vertex(pose, x, eps=1e-6):
+    """∂v/∂θ of every vertex by central differences: (P, V, 3)."""
+    out = np.empty((N_PARAMS, pose.n_vertices, 3))
+    for c in range(N_PARAMS):
+        d = np.zeros(N_PARAMS)
+        d[c] = eps
+        out[c] = (pose.skin(x + d) - pose.skin(x - d)) / (2 * eps)
+    return out
+
+
+@pytest.mark.parametrize("terms", [dict(model=1.0), dict(silhouette=1.0), dict(data=1.0),
+                                   dict(model=1.0, silhouette=0.5, data=2.0)])
+def test_normal_equations_match_finite_differences(scene, terms):
+    solver = solver_with(scene, **terms)
+    x = solver.limit(scene.start)
+    _, h, b = built(solver, x, scene.image)
+    w = solver.work
+    n = int(w.n_rows[0])
+    assert 50 < n <= len(w.row_vertex)
+    dv = fd_vertex(scene.pose, x)
+    rows = np.einsum("pri,ri->rp", dv[:, w.row_vertex[:n]], w.row_g[:n])   # (R, P)
+    r, wt = w.row_rw[:n, 0], w.row_rw[:n, 1]
+    np.testing.assert_allclose(h, rows.T @ (wt[:, None] * rows), rtol=1e-5,
+                               atol=1e-6 * np.abs(h).max())
+    np.testing.assert_allclose(b, rows.T @ (wt * r), rtol=1e-5, atol=1e-6 * np.abs(b).max())
+
+
+def test_orientation_rows_match_finite_differences(scene):
+    solver = solver_with(scene, orient=1.0)
+    readings = virtual_sensors(scene.pose.joints(scene.truth)[1][None])[0]
+    orient = orientation_targets(readings, np.ones(len(IMU_NAMES)), np.ones(len(IMU_NAMES), bool))
+    x = solver.limit(scene.start)
+
+    def residuals(p):
+        rot = scene.pose.joints(p)[1]
+        return (quat.rotate(rot[orient.joints], orient.local) - orient.targets).reshape(-1)
+    eps = 1e-6
+    jac = np.stack([(residuals(x + eps * e) - residuals(x - eps * e)) / (2 * eps)
+                    for e in np.eye(N_PARAMS)], axis=1)
+    energy, h, b = built(solver, x, scene.image, orient)
+    scale = 1.0 / (len(orient.joints) * solver.params.weights.sigma_orient ** 2)
+    np.testing.assert_allclose(h, scale * jac.T @ jac, atol=1e-7 * np.abs(h).max())
+    np.testing.assert_allclose(b, scale * jac.T @ residuals(x), atol=1e-7 * np.abs(b).max())
+    assert energy == pytest.approx(scale * residuals(x) @ residuals(x))
+
+
+def test_damped_step_matches_numpy():
+    rng = np.random.default_rng(2)
+    a = rng.normal(size=(N_PARAMS, 60))
+    h = a @ a.T
+    b = rng.normal(size=N_PARAMS)
+    active = np.sort(rng.choice(N_PARAMS, 30, replace=False)).astype(np.int32)
+    step = np.empty(N_PARAMS)
+    assert kernel.damped_step(h, b, active, 0.1, step)
+    sub = h[np.ix_(active, active)]
+    damped = sub + np.diag(0.1 * np.diag(sub) + 1e-9 * np.diag(sub).max() + 1e-12)
+    expected = np.zeros(N_PARAMS)
+    expected[active] = -np.linalg.solve(damped, b[active])
+    np.testing.assert_allclose(step, expected, rtol=1e-9, atol=1e-12)
+    assert not kernel.damped_step(-h, b, active, 0.0, step)
+
+
+def test_solve_lowers_the_energy_and_approaches_the_truth(scene):
+    solver = DenseSolver(scene.pose, scene.rig.intr)
+    out = solver.solve(scene.start, scene.image, ALL)
+    assert out.energy < out.start_energy
+    assert np.all(np.diff(out.history) <= 0)
+
+    def error(x):
+        return np.linalg.norm(scene.pose.joints(x)[0][EVAL_INDEX]
+                              - scene.pose.joints(scene.truth)[0][EVAL_INDEX], axis=1).mean()
+    assert error(out.params) < 0.5 * error(scene.start)
+
+
+def test_every_weight_zero_leaves_the_start(scene):
+    """With every weight zero the dense stage is the lookups alone: the fused pose is the
+    start the tie rule picks (X^DB), as documented in docs/tracker_stages.md."""
+    solver = solver_with(scene)
+    out = solver.solve(scene.start, scene.image, ALL)
+    assert out.energy == 0.0
+    np.testing.assert_array_equal(out.params, solver.limit(scene.start))
+
+
+# ------------------------------------------------------------------ end to end
+
+@pytest.fixture(scope="module")
+def drink(tmp_path_factory):
+    data = config.data_dir()
+    out = tmp_path_factory.mktemp("rec") / "drink.rec"
+    synthesize(data / "mocap/cmu_daz/13/13_09.bvh.gz", out, data=data, seed=3, start=1.0,
+               seconds=2.0, show_progress=False)
+    return out
+
+
+def test_a_held_out_clip_tracks_end_to_end(drink):
+    """13_09 (drinking) is in none of the database's clips."""
+    db = PoseDatabase.build(config.data_dir(), clips=STACK_DB_CLIPS, progress=False)
+    params, states = track(drink, db, "dense")
+    assert states.count("tracking") > 40
+    truth = [schema.decode(p) for _, _, p in RecordingReader(drink)]
+    truth = [m for m in truth if getattr(m, "type", None) == "truth"]
+    reader = RecordingReader(drink)
+    pose = PoseModel(BodyModel.load("tracker").fit(Skeleton.from_meta(reader.meta["actor"])))
+    assert len(truth) == len(params) and truth[0].joints == JOINTS
+    err = np.array([np.linalg.norm(pose.joints(p)[0][EVAL_INDEX] - t.position[EVAL_INDEX],
+                                   axis=1).mean() for p, t in zip(params, truth)])
+    tracking = np.array(states) == "tracking"
+    # 44 mm here with this small database of dance clips (7 mm in the benchmark's)
+    assert err[tracking].mean() < 0.06
+
+
+def test_dense_settings_are_checked(scene):
+    with pytest.raises(EnergyError, match="sigma_model"):
+        DenseSolver(scene.pose, scene.rig.intr,
+                    DenseParams(weights=DenseWeights(sigma_model=0.0)))
+    with pytest.raises(EnergyError, match="n_iter"):
+        DenseSolver(scene.pose, scene.rig.intr, DenseParams(n_iter=-1))
+    assert TrackerSettings().dense == DenseParams()
