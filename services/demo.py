@@ -39,6 +39,7 @@ from common.net.transport import (Keys, TransportError, free_port, loopback_args
                                   query_json)
 from common.sim.synthesis import SynthError, synthesize
 from common.tracker.metrics import joint_errors
+from common.tracker.variants import DEFAULT_VARIANT, NAMES as VARIANTS
 from common.wire import schema
 from common.wire.rec_info import summarize
 
@@ -66,6 +67,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="synthesise a recording of the default clip and summarise it instead")
     p.add_argument("--output", help="--offline: where to keep the recording "
                                     "(default: cache folder)")
+    p.add_argument("--variant", choices=VARIANTS, default=DEFAULT_VARIANT,
+                   help=f"live: the tracker's variant (default: {DEFAULT_VARIANT}, the tracker's)")
     p.add_argument("--data", help="data folder (default: $FUSEPOSE_DATA or ../shared/data)")
     return p
 
@@ -146,7 +149,8 @@ class Children:
         return codes
 
 
-def _child_argv(ports: dict[str, int], data: Path, db: Path) -> dict[str, list[str]]:
+def _child_argv(ports: dict[str, int], data: Path, db: Path,
+                variant: str = DEFAULT_VARIANT) -> dict[str, list[str]]:
     def net(name: str) -> list[str]:
         return loopback_args(listen=ports[name], connect=[p for n, p in ports.items() if n != name])
     common = ["--data", str(data)]
@@ -157,7 +161,7 @@ def _child_argv(ports: dict[str, int], data: Path, db: Path) -> dict[str, list[s
         "imu": ["gateway", "imu", "--source", "synthetic", "--bvh", DEFAULT_CLIP,
                 "--seed", str(SEED), *common, *net("imu")],
         "tracker": ["tracker", "--id", TRACKER_ID, "--actor-clip", DEFAULT_CLIP, "--db", str(db),
-                    *common, *net("tracker")],
+                    "--variant", variant, *common, *net("tracker")],
     }
 
 
@@ -254,7 +258,7 @@ def live(args: argparse.Namespace) -> int:
     logs.mkdir(parents=True, exist_ok=True)
     ports = {name: free_port() for name in ("view", *CHILDREN)}
     children = Children(logs)
-    for name, argv in _child_argv(ports, data, default_path()).items():
+    for name, argv in _child_argv(ports, data, default_path(), args.variant).items():
         children.start(name, argv)
     print(f"started depth gateway, IMU gateway and tracker on 127.0.0.1 ports "
           f"{', '.join(str(ports[n]) for n in CHILDREN)} (logs: {logs})")

@@ -23,7 +23,7 @@ from common.tracker.database import DatabaseError, PoseDatabase
 from common.tracker.factory import TrackerBuildError, TrackerFactory, tracker_factory
 from common.tracker.metrics import IN_VIEW_MIN, SequenceErrors, joint_errors
 from common.tracker.session import TrackingSession
-from common.tracker.variants import NAMES as VARIANTS
+from common.tracker.variants import DEFAULT_VARIANT, NAMES as VARIANTS
 from common.wire import schema
 from common.wire.recording import RecordingError, RecordingReader, RecordingWriter
 
@@ -34,7 +34,7 @@ PLOT_JOINTS = ("Head", "LeftHand", "RightHand", "LeftForeArm", "RightForeArm",
 def add_parser(sub) -> None:
     p = sub.add_parser("eval", help="track recordings offline and score them against truth")
     p.add_argument("recordings", nargs="+", metavar="REC")
-    p.add_argument("--variant", choices=VARIANTS, default="hdb")
+    p.add_argument("--variant", choices=VARIANTS, default=DEFAULT_VARIANT)
     p.add_argument("--json", metavar="OUT", help="write the figures as JSON")
     p.add_argument("--poses-out", metavar="REC",
                    help="write the tracked poses (one recording; with several inputs, "

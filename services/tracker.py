@@ -46,7 +46,7 @@ from common.skeleton import Skeleton
 from common.tracker.database import DatabaseError, PoseDatabase
 from common.tracker.factory import TrackerBuildError, tracker_factory
 from common.tracker.live import LiveSettings, LiveSettingsError, LiveTracker
-from common.tracker.variants import NAMES as VARIANTS
+from common.tracker.variants import DEFAULT_VARIANT, NAMES as VARIANTS
 from common.tracker.warm_up import warm_up
 from common.wire import schema
 
@@ -189,7 +189,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     "capture time and publishes poses on {prefix}/pose/{id}.")
     p.add_argument("--id", default=DEFAULT_ID,
                    help=f"tracker name: pose/calibrate/info/alive key (default: {DEFAULT_ID})")
-    p.add_argument("--variant", choices=VARIANTS, default="hdb",
+    p.add_argument("--variant", choices=VARIANTS, default=DEFAULT_VARIANT,
                    help="tracker variant (default: hdb, the full method)")
     g = p.add_argument_group("actor (the person's skeleton; default: the skeleton of the "
                              "demo's synthetic clip, what the synthetic gateways render)")

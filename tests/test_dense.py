@@ -23,7 +23,7 @@ from common.tracker.energy import NO_ORIENTATION, EnergyError, PoseModel, orient
 from common.wire import schema
 from common.wire.recording import RecordingReader
 from common.tracker.pipeline import TrackerSettings
-from mocap_scene import posed_truth
+from mocap_scene import HIPS_Z_M, posed_truth
 from stack import STACK_DB_CLIPS
 from test_hdbi import track
 
@@ -88,7 +88,7 @@ def normals_reference(points, mask, step, jump):
 
 def test_depth_normals_match_the_reference_and_a_plane():
     rig, pose, truth = posed_truth("cmu_daz/13/13_18.bvh.gz")
-    image, mask = rendered(rig, pose, truth)
+    image, mask, _ = rendered(rig, pose, truth)
     got = np.empty_like(image)
     depth_normals(image, mask, 2, 0.05, got)
     np.testing.assert_allclose(got, normals_reference(image, mask, 2, 0.05), atol=1e-12)
@@ -109,7 +109,7 @@ def rendered(rig, pose, params):
     out = render_into(new_result(rig.intr), pose.skin(params), rig.body.model.tris.astype(np.int32),
                       rig.intr)
     mask = out.depth > 0
-    return np.ascontiguousarray(rig.intr.back_project(out.depth)), mask
+    return np.ascontiguousarray(rig.intr.back_project(out.depth)), mask, out.depth
 
 
 @dataclasses.dataclass
@@ -124,10 +124,12 @@ class Scene:
 @pytest.fixture(scope="module")
 def scene():
     rig, pose, truth = posed_truth("cmu_daz/13/13_18.bvh.gz")   # boxing
-    points, mask = rendered(rig, pose, truth)
+    points, mask, depth_m = rendered(rig, pose, truth)
     dense = DenseImage(rig.intr)
     pixels = np.flatnonzero(mask.reshape(-1)).astype(np.int32)
-    image = dense.observe(mask, points.reshape(-1, 3)[pixels], pixels)
+    # A wall 1.5 m behind the hips: the silhouette's evidence is background measured.
+    depth = np.where(mask, np.round(depth_m * 1e3), (HIPS_Z_M + 1.5) * 1e3).astype(np.uint16)
+    image = dense.observe(mask, points.reshape(-1, 3)[pixels], pixels, depth, 1e-3)
     rng = np.random.default_rng(5)
     start = truth.copy()
     start[:3] += [0.03, -0.02, 0.04]

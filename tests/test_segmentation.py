@@ -193,3 +193,23 @@ def _dilate(mask):
     for dv, du in OFFSETS:
         out |= np.roll(mask, (dv, du), axis=(0, 1))
     return out
+
+
+def test_with_attached_adds_a_forearm_held_in_front_of_the_torso():
+    """A patch 30 cm in front of the torso is a component of its own (the step exceeds
+    max_jump), so the person leaves it out; with_attached takes it back, and nothing
+    that does not touch the person."""
+    intr = kinect_v1()
+    depth = np.full((intr.height, intr.width), 4000, np.uint16)     # a wall at 4 m
+    depth[60:200, 130:190] = 2500                                   # the torso
+    depth[100:120, 150:170] = 2200                                  # a forearm in front
+    depth[20:40, 20:40] = 2500                                      # something apart
+    seg = Segmenter(intr, SegmentParams(max_planes=1))
+    person = seg.segment(depth, 1e-3)
+    whole = seg.with_attached(person)
+    forearm = np.zeros_like(person.mask)
+    forearm[100:120, 150:170] = True
+    assert not person.mask[forearm].any() and person.n == 140 * 60 - 400
+    assert whole.mask[forearm].all() and whole.n == 140 * 60
+    assert not whole.mask[20:40, 20:40].any()
+    np.testing.assert_allclose(whole.points[:, 2].max(), 2.5)

@@ -35,6 +35,7 @@ VARIANT_BOUND_MM = {
     "imu": 135.0,    # measured 91.5 (root-relative)
     "hdbi": 70.0,    # measured 46.5
     "hdbr": 35.0,    # measured 23.6
+    "dense": 35.0,   # measured 22.6
 }
 
 

@@ -34,9 +34,10 @@ from common.kernels.posing import pose_matrices
 from common.kernels.qmath import qrot
 
 # One depth frame: mask bool[H,W], points/normals f8[H,W,3] (the person's pixels),
-# near_v/near_u int32[H,W] (nearest person pixel), samples/sample_px: the data
-# points f8[S,3] pulled onto the model; fx fy cx cy the intrinsics.
-Image = namedtuple("Image", "mask points normals near_v near_u samples fx fy cx cy")
+# near_v/near_u int32[H,W] (nearest person pixel), samples f8[S,3] (the data
+# points pulled onto the model), depth uint16[H,W] the frame (0 = no measurement)
+# with scale (m per unit), fx fy cx cy the intrinsics.
+Image = namedtuple("Image", "mask points normals near_v near_u samples depth scale fx fy cx cy")
 
 # Term weights and scales (floats; common.tracker.dense.DenseWeights documents each).
 Terms = namedtuple("Terms", "model sigma_model gate_model silhouette sigma_sil data sigma_data "
@@ -56,7 +57,7 @@ Surface = namedtuple("Surface", "normals0 subset top rigid dof_start dofs is_tra
 # weight, n_rows int64[1], rows past R counted, not logged) records the last build's
 # data rows (diagnostics and the reference tests).
 Work = namedtuple("Work", "pos rot axes mats verts normals facing visible zbuf vis_pts vis_idx "
-                          "n_vis origin dims start order cell_id jac touched stamp twist omega_row "
+                          "n_vis origin dims start order cell_id acc_w acc_r merged jac touched stamp twist omega_row "
                           "omega joint_mark joint_list blocks block_b row_vertex row_g row_rw "
                           "n_rows h b h_try b_try terms terms_try")
 
@@ -108,7 +109,8 @@ def splat_visibility(subset, verts, normals, fx, fy, cx, cy, tol, zbuf, facing, 
     A vertex faces the camera when its normal points against its viewing
     ray; the facing vertices are splatted into zbuf f8[h,w] (a z-buffer at
     1/s of the image, s = the image width over w) and a facing vertex is
-    visible unless the splat is nearer than it by more than ``tol``.
+    visible when it projects into the image (off it the data say nothing) and
+    the buffer at its cell is not nearer than it by more than ``tol``.
     Returns how many are visible.
     """
     h, w = zbuf.shape
@@ -126,7 +128,7 @@ def splat_visibility(subset, verts, normals, fx, fy, cx, cy, tol, zbuf, facing, 
         seen = False
         if facing[i]:
             u, v = _cell(verts[i, 0], verts[i, 1], verts[i, 2], fx, fy, cx, cy, zbuf.shape)
-            seen = u < 0 or verts[i, 2] <= zbuf[v, u] + tol
+            seen = u >= 0 and verts[i, 2] <= zbuf[v, u] + tol
         visible[i] = seen
         count += seen
     return count
@@ -326,8 +328,8 @@ def build(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, pa
     work.blocks[:] = 0.0
     work.block_b[:] = 0.0
     work.n_rows[0] = 0
-    splat_visibility(surface.subset, work.verts, work.normals, image.fx, image.fy, image.cx, image.cy,
-                     terms.visible_tol, work.zbuf, work.facing, work.visible)
+    splat_visibility(surface.subset, work.verts, work.normals, image.fx, image.fy, image.cx,
+                     image.cy, terms.visible_tol, work.zbuf, work.facing, work.visible)
     _model_terms(rig, surface, image, terms, work, h, b, energies)
     _data_term(rig, surface, image, terms, work, h, b, energies)
     if orient.joints.shape[0] > 0 and terms.orient > 0.0:
@@ -341,8 +343,10 @@ def build(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, pa
 @nb.njit(cache=True)
 def _model_terms(rig, surface, image, terms, work, h, b, energies):
     """Model -> data: each visible vertex of the subset against the observed surface
-    at its pixel (point-to-plane, gated in depth), or, off the person, towards the
-    nearest person pixel's ray (silhouette)."""
+    at its pixel (point-to-plane, gated in depth), or, where the camera measured
+    the background behind it, towards the nearest person pixel's ray
+    (silhouette).  A pixel without a measurement or with something nearer is no
+    evidence either way."""
     hh, ww = image.mask.shape
     verts, normals = work.verts, work.normals
     n_vis = 0
@@ -374,8 +378,13 @@ def _model_terms(rig, surface, image, terms, work, h, b, energies):
             e_model += rho
             add_row(rig, surface, work, i, g0, g1, g2, r, w_model * rw, h, b)
             continue
-        nv = image.near_v[min(max(v, 0), hh - 1), min(max(u, 0), ww - 1)]
-        nu = image.near_u[min(max(v, 0), hh - 1), min(max(u, 0), ww - 1)]
+        if not inside:
+            continue
+        measured = image.depth[v, u] * image.scale
+        if measured == 0.0 or measured < z - terms.gate_model:
+            continue   # no measurement (shadow, dropout) or something nearer: no evidence
+        nv = image.near_v[v, u]
+        nu = image.near_u[v, u]
         if nv < 0:
             e_sil += 1.0
             continue
@@ -407,6 +416,8 @@ def _data_term(rig, surface, image, terms, work, h, b, energies):
     e = 0.0
     gate2 = terms.gate_data ** 2
     samples, normals = image.samples, work.normals
+    acc_w, acc_r, merged = work.acc_w, work.acc_r, work.merged
+    n_merged = 0
     q = np.empty(3)
     for s in range(n_samples):
         q[0], q[1], q[2] = samples[s, 0], samples[s, 1], samples[s, 2]
@@ -423,11 +434,22 @@ def _data_term(rig, surface, image, terms, work, h, b, energies):
         if dx * dx + dy * dy + dz * dz > gate2:
             e += 1.0
             continue
-        g0, g1, g2 = normals[i, 0], normals[i, 1], normals[i, 2]
-        r = g0 * dx + g1 * dy + g2 * dz
+        r = normals[i, 0] * dx + normals[i, 1] * dy + normals[i, 2] * dz
         rho, rw = _rho(r * r / terms.sigma_data ** 2)
         e += rho
-        add_row(rig, surface, work, i, g0, g1, g2, r, weight * rw, h, b)
+        # Rows of one vertex share g (its normal): Σ w_s J r_s = J Σ w_s r_s and
+        # Σ w_s J Jᵀ = (Σ w_s) J Jᵀ, so they enter as one row.
+        if acc_w[i] == 0.0:
+            merged[n_merged] = i
+            n_merged += 1
+        acc_w[i] += weight * rw
+        acc_r[i] += weight * rw * r
+    for k in range(n_merged):
+        i = merged[k]
+        add_row(rig, surface, work, i, normals[i, 0], normals[i, 1], normals[i, 2],
+                acc_r[i] / acc_w[i], acc_w[i], h, b)
+        acc_w[i] = 0.0
+        acc_r[i] = 0.0
     energies[E_DATA] = terms.data * e / n_samples
 
 

@@ -165,7 +165,8 @@ def new_work(model: PoseModel, intr: Intrinsics, params: DenseParams) -> kernel.
         zbuf=np.empty((zh, zw)), vis_pts=np.empty((nv, 3)), vis_idx=np.empty(nv, np.int32),
         n_vis=np.zeros(1, np.int64), origin=np.empty(3), dims=np.empty(3, np.int64),
         start=np.empty(kernel.MAX_GRID_CELLS + 1, np.int32), order=np.empty(nv, np.int32),
-        cell_id=np.empty(nv, np.int32), jac=np.empty(p), touched=np.empty(p, np.int32),
+        cell_id=np.empty(nv, np.int32), acc_w=np.zeros(nv), acc_r=np.zeros(nv),
+        merged=np.empty(nv, np.int32), jac=np.empty(p), touched=np.empty(p, np.int32),
         stamp=np.zeros(1, np.int64), twist=np.empty((p, 6)), omega_row=np.empty(6),
         omega=np.empty((nj, 6)), joint_mark=np.zeros(nj, np.int64),
         joint_list=np.empty(nj, np.int32), blocks=np.empty((nj, 6, 6)), block_b=np.empty((nj, 6)),
@@ -189,9 +190,11 @@ class DenseImage:
         self._scratch = (np.empty((h, w), np.int32), np.empty(n, np.int32), np.empty(n + 1),
                          np.empty(n))
 
-    def observe(self, mask: np.ndarray, points: np.ndarray, pixels: np.ndarray) -> kernel.Image:
+    def observe(self, mask: np.ndarray, points: np.ndarray, pixels: np.ndarray,
+                depth: np.ndarray, scale: float) -> kernel.Image:
         """The person's mask (H, W) bool, points (N, 3) and flat pixel indices (N,)
-        (``Segmentation``) as the kernel reads them."""
+        (``Segmentation``), with the frame (uint16, ``scale`` m per unit), as the
+        kernel reads them."""
         intr, p = self.intr, self.params
         if mask.shape != (intr.height, intr.width) or mask.dtype != np.bool_:
             raise EnergyError(f"mask must be bool {(intr.height, intr.width)}, "
@@ -202,6 +205,7 @@ class DenseImage:
         feature_transform(mask, self._near_v, self._near_u, *self._scratch)
         return kernel.Image(mask, self._points, self._normals, self._near_v, self._near_u,
                             _samples(points, pixels, intr.width, p.n_samples),
+                            np.ascontiguousarray(depth, dtype=np.uint16), float(scale),
                             float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy))
 
 

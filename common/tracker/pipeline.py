@@ -210,7 +210,9 @@ class Tracker:
             if var.orientation_term and aligned else None
         fused = None
         if var.generative == "dense":
-            image = self.dense_image.observe(seg.mask, seg.points, seg.pixels)
+            whole = self.segmenter.with_attached(seg)
+            image = self.dense_image.observe(whole.mask, whole.points, whole.pixels, depth,
+                                             scale)
             fused = fuse_dense(x_db, self.last, x_s, image, v.active, self.dense_solver, orient,
                                self.dense_solver.predict(self.last, self.before))
             final, energy = fused.params, fused.energy

@@ -21,6 +21,7 @@ import numbers
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from common.camera import Intrinsics
 from common.kernels.segment import foreground, gather_component, largest_component, plane_hypotheses
@@ -104,6 +105,24 @@ class Segmenter:
     def planes(self) -> np.ndarray:
         """(P, 4) background planes (n, d), n·p + d = 0, in camera space."""
         return self._planes.copy()
+
+    def with_attached(self, seg: Segmentation) -> Segmentation:
+        """``seg`` (this frame's person) with every other foreground component that
+        touches it in the image, whatever the depth step between them.
+
+        A forearm held more than ``max_jump`` in front of the torso is a component
+        of its own, and the largest component leaves it out; the dense stage needs
+        it (a model forearm placed there would otherwise be pushed off it).
+        """
+        h, w = seg.mask.shape
+        if seg.n == 0:
+            return seg
+        fg = np.zeros(h * w, bool)
+        fg[self._fg[:self._n_fg]] = True
+        labels, _ = ndimage.label(fg.reshape(h, w), structure=_EIGHT)
+        touching = np.unique(labels[ndimage.binary_dilation(seg.mask, structure=_EIGHT)])
+        members = np.flatnonzero(np.isin(labels, touching[touching > 0]).reshape(-1))
+        return _gather(self._z, members.astype(np.int32), self._rx, self._ry)
 
     def up(self) -> np.ndarray | None:
         """Gravity's up in camera space: the floor's normal, or None without a floor.
@@ -216,6 +235,9 @@ class Segmenter:
         if not (_is_number(scale) and math.isfinite(scale) and scale > 0):
             raise SegmentationError(f"scale must be a positive number of metres per unit, got {scale!r}")
         return np.ascontiguousarray(depth)
+
+
+_EIGHT = np.ones((3, 3), bool)
 
 
 def segment_rendered(depth_m: np.ndarray, intr: Intrinsics, mask: np.ndarray | None = None) -> Segmentation:

@@ -59,6 +59,9 @@ _ALL = (
 )
 VARIANTS: dict[str, Variant] = {v.name: v for v in _ALL}
 NAMES: tuple[str, ...] = tuple(VARIANTS)
+# The default of eval, tracker and demo: the most accurate variant that holds the budgets
+# of DESIGN §9 (dense is more accurate but runs below 120 frames/s; docs/benchmark.md).
+DEFAULT_VARIANT = "hdb"
 
 
 def variant(name: str) -> Variant:
