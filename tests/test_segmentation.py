@@ -213,3 +213,24 @@ def test_with_attached_adds_a_forearm_held_in_front_of_the_torso():
     assert whole.mask[forearm].all() and whole.n == 140 * 60
     assert not whole.mask[20:40, 20:40].any()
     np.testing.assert_allclose(whole.points[:, 2].max(), 2.5)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_with_attached_matches_scipy_labels(figure, seed):
+    """The person plus every foreground component touching it (8-connected), as
+    scipy.ndimage.label finds them on the foreground mask."""
+    from scipy import ndimage
+    intr = kinect_v1()
+    seg = Segmenter(intr)
+    depth = sim_frame(figure[1], seed=seed)
+    rng = np.random.default_rng(seed)
+    v, u = rng.integers(20, 220), rng.integers(20, 300)
+    depth[v:v + 15, u:u + 15] = 1000     # a box 1 m from the camera, somewhere
+    person = seg.segment(depth, 1e-3)
+    whole = seg.with_attached(person)
+    fg = seg._z > 0
+    labels, _ = ndimage.label(fg, structure=np.ones((3, 3), bool))
+    touching = np.unique(labels[ndimage.binary_dilation(person.mask, structure=np.ones((3, 3)))])
+    expected = np.isin(labels, touching[touching > 0])
+    np.testing.assert_array_equal(whole.mask, expected)
+    assert (np.diff(whole.pixels) > 0).all() and whole.mask[person.mask].all()

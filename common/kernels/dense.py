@@ -13,9 +13,9 @@ With the twist of DOF k, ξ_k = (a_k, p_j × a_k), and ω = (v × g, g) this is
 ξ_k · ω for every DOF at or above the joints that skin the vertex, so the
 rows' share of JᵀWJ is summed as 6×6 blocks w ω ωᵀ per joint and spread over
 the DOFs once per build (:func:`add_row`); only a blended vertex's deeper
-joints get entries of their own.  The IMU rows (an axis fixed in bone b, rotated by the
-bone's global rotation, against the measured axis) have ∂d/∂θ_k = a_k × d;
-the temporal and limit rows are per parameter.  Terms are robust
+joints get entries of their own.  The IMU rows (an axis fixed in bone b,
+rotated by the bone's global rotation, against the measured axis) have
+∂d/∂θ_k = a_k × d; the temporal and limit rows are per parameter.  Terms are robust
 (Geman–McClure ρ(s) = s²/(1+s²) of the residual in units of its scale,
 reweighted every association) and each is a mean over its rows, so every
 term's weight reads the same whatever the person's size in the image.
@@ -29,7 +29,6 @@ from collections import namedtuple
 import numba as nb
 import numpy as np
 
-from common.kernels.nngrid import grid_fill, grid_layout, grid_nearest
 from common.kernels.posing import pose_matrices
 from common.kernels.qmath import qrot
 
@@ -42,7 +41,7 @@ Image = namedtuple("Image", "mask points normals near_v near_u samples depth sca
 # Term weights and scales (floats; common.tracker.dense.DenseWeights documents each).
 Terms = namedtuple("Terms", "model sigma_model gate_model silhouette sigma_sil data sigma_data "
                             "gate_data orient sigma_orient temporal sigma_rot sigma_trans "
-                            "limits limit_margin visible_tol")
+                            "limits limit_margin visible_tol data_window")
 
 # The body's constant data: rest normals f8[V,3]; the vertices whose model -> data
 # rows are evaluated, subset int32[M] (spread over the mesh); per vertex its top
@@ -56,15 +55,14 @@ Surface = namedtuple("Surface", "normals0 subset top rigid dof_start dofs is_tra
 # The row log (row_vertex int32[R], row_g f8[R,3], row_rw f8[R,2] value and
 # weight, n_rows int64[1], rows past R counted, not logged) records the last build's
 # data rows (diagnostics and the reference tests).
-Work = namedtuple("Work", "pos rot axes mats verts normals facing visible zbuf vis_pts vis_idx "
-                          "n_vis origin dims start order cell_id acc_w acc_r merged jac touched stamp twist omega_row "
+Work = namedtuple("Work", "pos rot axes mats verts normals facing visible zbuf zid "
+                          "acc_w acc_r merged jac touched stamp twist omega_row "
                           "omega joint_mark joint_list blocks block_b row_vertex row_g row_rw "
                           "n_rows h b h_try b_try terms terms_try")
 
 # Indices of the per-term energies in Work.terms.
 E_MODEL, E_SIL, E_DATA, E_ORIENT, E_TEMPORAL, E_LIMITS = range(6)
 N_TERMS = 6
-MAX_GRID_CELLS = 1 << 14
 
 
 @nb.njit(cache=True, inline="always")
@@ -103,7 +101,7 @@ def pose_surface(rig, surface, params, work):
 
 
 @nb.njit(cache=True)
-def splat_visibility(subset, verts, normals, fx, fy, cx, cy, tol, zbuf, facing, visible):
+def splat_visibility(subset, verts, normals, fx, fy, cx, cy, tol, zbuf, zid, facing, visible):
     """Which vertices of ``subset`` the camera sees in the current pose.
 
     A vertex faces the camera when its normal points against its viewing
@@ -115,6 +113,7 @@ def splat_visibility(subset, verts, normals, fx, fy, cx, cy, tol, zbuf, facing, 
     """
     h, w = zbuf.shape
     zbuf[:] = np.inf
+    zid[:] = -1
     for i in subset:
         x, y, z = verts[i, 0], verts[i, 1], verts[i, 2]
         f = z > 0.0 and normals[i, 0] * x + normals[i, 1] * y + normals[i, 2] * z < 0.0
@@ -123,6 +122,7 @@ def splat_visibility(subset, verts, normals, fx, fy, cx, cy, tol, zbuf, facing, 
             u, v = _cell(x, y, z, fx, fy, cx, cy, zbuf.shape)
             if u >= 0 and z < zbuf[v, u]:
                 zbuf[v, u] = z
+                zid[v, u] = i
     count = 0
     for i in subset:
         seen = False
@@ -329,7 +329,7 @@ def build(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, pa
     work.block_b[:] = 0.0
     work.n_rows[0] = 0
     splat_visibility(surface.subset, work.verts, work.normals, image.fx, image.fy, image.cx,
-                     image.cy, terms.visible_tol, work.zbuf, work.facing, work.visible)
+                     image.cy, terms.visible_tol, work.zbuf, work.zid, work.facing, work.visible)
     _model_terms(rig, surface, image, terms, work, h, b, energies)
     _data_term(rig, surface, image, terms, work, h, b, energies)
     if orient.joints.shape[0] > 0 and terms.orient > 0.0:
@@ -404,15 +404,15 @@ def _model_terms(rig, surface, image, terms, work, h, b, energies):
 
 @nb.njit(cache=True)
 def _data_term(rig, surface, image, terms, work, h, b, energies):
-    """Data -> model: each sample to its nearest visible vertex, point-to-plane on the
-    model's normal there, gated by the distance."""
+    """Data -> model: each sample to the nearest seen vertex among the front-most
+    splats around its pixel (a projective search, no spatial index), point-to-plane
+    on the model's normal there, gated by the distance."""
     n_samples = image.samples.shape[0]
     if n_samples == 0 or terms.data == 0.0:
         return
     weight = terms.data / (n_samples * terms.sigma_data ** 2)
     verts, visible = work.verts, work.visible
-    have_grid = False
-    cell = 0.0
+    window = int(terms.data_window)
     e = 0.0
     gate2 = terms.gate_data ** 2
     samples, normals = image.samples, work.normals
@@ -421,12 +421,8 @@ def _data_term(rig, surface, image, terms, work, h, b, energies):
     q = np.empty(3)
     for s in range(n_samples):
         q[0], q[1], q[2] = samples[s, 0], samples[s, 1], samples[s, 2]
-        if not have_grid:
-            cell = _visible_grid(surface.subset, verts, visible, work)
-            have_grid = True
-        k, _ = grid_nearest(work.vis_pts[:work.n_vis[0]], work.origin, work.dims, cell,
-                            work.start, work.order, q, -1)
-        i = work.vis_idx[k] if k >= 0 else -1
+        i = _nearest_in_window(work.zid, work.visible, verts, q, image.fx, image.fy, image.cx,
+                               image.cy, window)
         if i < 0:
             e += 1.0
             continue
@@ -453,21 +449,25 @@ def _data_term(rig, surface, image, terms, work, h, b, energies):
     energies[E_DATA] = terms.data * e / n_samples
 
 
-@nb.njit(cache=True)
-def _visible_grid(subset, verts, visible, work):
-    """The visible vertices in a grid (work.vis_pts/vis_idx/n_vis); returns its cell."""
-    n = 0
-    vis_pts = work.vis_pts
-    for i in subset:
-        if visible[i]:
-            vis_pts[n, 0], vis_pts[n, 1], vis_pts[n, 2] = verts[i, 0], verts[i, 1], verts[i, 2]
-            work.vis_idx[n] = i
-            n += 1
-    work.n_vis[0] = n
-    pts = vis_pts[:n]
-    cell = grid_layout(pts, 0.04, MAX_GRID_CELLS, work.origin, work.dims)
-    grid_fill(pts, work.origin, cell, work.dims, work.start, work.order, work.cell_id)
-    return cell
+@nb.njit(cache=True, inline="always")
+def _nearest_in_window(zid, visible, verts, q, fx, fy, cx, cy, radius):
+    """The seen vertex nearest to q among the front-most splats within ``radius``
+    z-buffer cells of q's own cell; -1 if there is none."""
+    u, v = _cell(q[0], q[1], q[2], fx, fy, cx, cy, zid.shape)
+    if u < 0:
+        return -1
+    h, w = zid.shape
+    best = -1
+    best_d = np.inf
+    for vv in range(max(v - radius, 0), min(v + radius + 1, h)):
+        for uu in range(max(u - radius, 0), min(u + radius + 1, w)):
+            k = zid[vv, uu]
+            if k >= 0 and visible[k]:
+                d = (verts[k, 0] - q[0]) ** 2 + (verts[k, 1] - q[1]) ** 2 \
+                    + (verts[k, 2] - q[2]) ** 2
+                if d < best_d:
+                    best, best_d = k, d
+    return best
 
 
 @nb.njit(cache=True)
@@ -606,13 +606,14 @@ def _limit(value, lo, hi, wrap):
 
 @nb.njit(cache=True)
 def solve(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, x, active,
-          n_iter, damping0, work, history):
+          n_iter, damping0, tol, work, history):
     """Levenberg–Marquardt from x f8[P] (in/out) over the DOFs ``active`` int32[A].
 
     Every iteration associates again in the trial pose and builds its normal
     equations there; a trial with lower energy is kept and the damping cut,
     otherwise the damping grows and the step is taken again from the kept
-    pose's equations.  history f8[n_iter+1]: the kept energy per iteration.
+    pose's equations; a kept step that lowers the energy by less than ``tol`` of
+    it ends the solve.  history f8[n_iter+1]: the kept energy per iteration.
     Returns the energy of the pose left in x (its terms in work.terms).
     """
     energy = build(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, x, work,
@@ -628,12 +629,16 @@ def solve(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, x,
             e = build(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, trial,
                       work, work.h_try, work.b_try, work.terms_try)
             if e < energy:
+                converged = energy - e < tol * energy
                 energy = e
                 x[:] = trial
                 work.h[:] = work.h_try
                 work.b[:] = work.b_try
                 work.terms[:] = work.terms_try
                 damping = max(damping * 0.3, 1e-4)
+                if converged:
+                    history[it + 1:] = energy
+                    break
             else:
                 damping *= 4.0
         else:

@@ -91,6 +91,33 @@ def plane_hypotheses(z, rx, ry, triples, tol_a, tol_b, planes_out, counts_out):
 
 
 @nb.njit(cache=True)
+def attached_component(z, w, fg, person, visited, members):
+    """The pixels person int32[m] and every foreground pixel 8-connected to them,
+    whatever the depth step: members int32[>= n] gets them (person first);
+    returns n.  z, fg, visited as for :func:`largest_component`.
+    """
+    for p in fg:
+        visited[p] = False
+    offsets = (-w - 1, -w, -w + 1, -1, 1, w - 1, w, w + 1)
+    end = 0
+    for p in person:
+        visited[p] = True
+        members[end] = p
+        end += 1
+    head = 0
+    while head < end:
+        p = members[head]
+        head += 1
+        for off in offsets:
+            q = p + off
+            if z[q] > 0.0 and not visited[q]:
+                visited[q] = True
+                members[end] = q
+                end += 1
+    return end
+
+
+@nb.njit(cache=True)
 def largest_component(z, w, fg, max_jump, members, visited):
     """Largest 8-connected component of foreground pixels, neighbours joined when |Δz| < max_jump.
 

@@ -75,11 +75,13 @@ class DenseWeights:
 
 @dataclass(frozen=True)
 class DenseParams:
-    n_iter: int = 4               # LM iterations, each re-associating
+    n_iter: int = 3               # LM iterations, each re-associating
     damping: float = 0.01         # first LM damping (relative to the diagonal)
+    tol: float = 1e-3             # a kept step gaining less than this share of E ends the solve
     n_samples: int = 1000         # data -> model samples (about; a regular pixel grid)
     subset_cell: float = 0.03     # m: one model -> data vertex per cube of this edge (rest mesh)
     zbuf_scale: int = 2           # the visibility z-buffer at 1/this of the image
+    data_window: int = 4          # z-buffer cells around a sample searched for its vertex
     normal_step: int = 2          # px between the neighbours a normal is taken from
     normal_jump: float = 0.05     # m: a larger depth step is an edge, not the surface
     velocity_decay: float = 0.5   # the predicted pose: last + this × (last - the one before)
@@ -162,16 +164,15 @@ def new_work(model: PoseModel, intr: Intrinsics, params: DenseParams) -> kernel.
         pos=np.empty((nj, 3)), rot=np.empty((nj, 4)), axes=np.empty((p, 3)),
         mats=np.empty((nj, 3, 4)), verts=np.empty((nv, 3)), normals=np.empty((nv, 3)),
         facing=np.empty(nv, np.bool_), visible=np.empty(nv, np.bool_),
-        zbuf=np.empty((zh, zw)), vis_pts=np.empty((nv, 3)), vis_idx=np.empty(nv, np.int32),
-        n_vis=np.zeros(1, np.int64), origin=np.empty(3), dims=np.empty(3, np.int64),
-        start=np.empty(kernel.MAX_GRID_CELLS + 1, np.int32), order=np.empty(nv, np.int32),
-        cell_id=np.empty(nv, np.int32), acc_w=np.zeros(nv), acc_r=np.zeros(nv),
-        merged=np.empty(nv, np.int32), jac=np.empty(p), touched=np.empty(p, np.int32),
-        stamp=np.zeros(1, np.int64), twist=np.empty((p, 6)), omega_row=np.empty(6),
-        omega=np.empty((nj, 6)), joint_mark=np.zeros(nj, np.int64),
-        joint_list=np.empty(nj, np.int32), blocks=np.empty((nj, 6, 6)), block_b=np.empty((nj, 6)),
+        zbuf=np.empty((zh, zw)), zid=np.empty((zh, zw), np.int32),
+        acc_w=np.zeros(nv), acc_r=np.zeros(nv), merged=np.empty(nv, np.int32),
+        jac=np.empty(p), touched=np.empty(p, np.int32), stamp=np.zeros(1, np.int64),
+        twist=np.empty((p, 6)), omega_row=np.empty(6), omega=np.empty((nj, 6)),
+        joint_mark=np.zeros(nj, np.int64), joint_list=np.empty(nj, np.int32),
+        blocks=np.empty((nj, 6, 6)), block_b=np.empty((nj, 6)),
         row_vertex=np.empty(n_log, np.int32), row_g=np.empty((n_log, 3)),
-        row_rw=np.empty((n_log, 2)), n_rows=np.zeros(1, np.int64), h=np.empty((p, p)), b=np.empty(p), h_try=np.empty((p, p)), b_try=np.empty(p),
+        row_rw=np.empty((n_log, 2)), n_rows=np.zeros(1, np.int64),
+        h=np.empty((p, p)), b=np.empty(p), h_try=np.empty((p, p)), b_try=np.empty(p),
         terms=np.empty(kernel.N_TERMS), terms_try=np.empty(kernel.N_TERMS))
 
 
@@ -229,7 +230,8 @@ class DenseSolver:
         self.model = model
         self.params = params
         self.surface = surface_of(model, params.subset_cell)
-        self.terms = kernel.Terms(*(float(v) for v in astuple(params.weights)))
+        self.terms = kernel.Terms(*(float(v) for v in astuple(params.weights)),
+                                  float(params.data_window))
         self.work = new_work(model, intr, params)
         self._lo = np.ascontiguousarray(LIMITS[:, 0])
         self._hi = np.ascontiguousarray(LIMITS[:, 1])
@@ -267,7 +269,8 @@ class DenseSolver:
         prior = self._no_prior if prior is None else check_params(prior)
         energy = kernel.solve(self.model.rig, self.surface, image, orient, prior, has_prior,
                               self._lo, self._hi, self._wrap, self.terms, x, active,
-                              int(n_iter), float(self.params.damping), self.work,
+                              int(n_iter), float(self.params.damping), float(self.params.tol),
+                              self.work,
                               self._history)
         return DenseResult(x, float(energy), float(self._history[0]),
                            dict(zip(TERM_NAMES, self.work.terms.tolist())),
@@ -277,9 +280,9 @@ class DenseSolver:
 def _check(p: DenseParams) -> None:
     if not isinstance(p, DenseParams):
         raise EnergyError(f"dense settings must be a DenseParams, got {type(p).__name__}")
-    bad = [n for n in ("n_iter", "n_samples", "zbuf_scale", "normal_step")
+    bad = [n for n in ("n_iter", "n_samples", "zbuf_scale", "normal_step", "data_window")
            if not (isinstance(getattr(p, n), int) and getattr(p, n) >= (0 if n == "n_iter" else 1))]
-    bad += [n for n in ("damping", "subset_cell", "normal_jump")
+    bad += [n for n in ("damping", "tol", "subset_cell", "normal_jump")
             if not (math.isfinite(getattr(p, n)) and getattr(p, n) > 0)]
     if not 0.0 <= p.velocity_decay <= 1.0:
         bad.append("velocity_decay in [0, 1]")

@@ -21,10 +21,10 @@ import numbers
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 from common.camera import Intrinsics
-from common.kernels.segment import foreground, gather_component, largest_component, plane_hypotheses
+from common.kernels.segment import (attached_component, foreground, gather_component,
+                                   largest_component, plane_hypotheses)
 
 
 FLOOR_MIN_UP = 0.8  # |n_y| of a plane that can be the floor (camera tilted < ~35°)
@@ -112,17 +112,14 @@ class Segmenter:
 
         A forearm held more than ``max_jump`` in front of the torso is a component
         of its own, and the largest component leaves it out; the dense stage needs
-        it (a model forearm placed there would otherwise be pushed off it).
+        it (a model forearm placed there would otherwise be pushed off it).  Only
+        for the frame last segmented.
         """
-        h, w = seg.mask.shape
         if seg.n == 0:
             return seg
-        fg = np.zeros(h * w, bool)
-        fg[self._fg[:self._n_fg]] = True
-        labels, _ = ndimage.label(fg.reshape(h, w), structure=_EIGHT)
-        touching = np.unique(labels[ndimage.binary_dilation(seg.mask, structure=_EIGHT)])
-        members = np.flatnonzero(np.isin(labels, touching[touching > 0]).reshape(-1))
-        return _gather(self._z, members.astype(np.int32), self._rx, self._ry)
+        n = attached_component(self._z.reshape(-1), self.intr.width, self._fg[:self._n_fg],
+                               seg.pixels, self._visited, self._members)
+        return _gather(self._z, np.sort(self._members[:n]), self._rx, self._ry)
 
     def up(self) -> np.ndarray | None:
         """Gravity's up in camera space: the floor's normal, or None without a floor.
@@ -235,9 +232,6 @@ class Segmenter:
         if not (_is_number(scale) and math.isfinite(scale) and scale > 0):
             raise SegmentationError(f"scale must be a positive number of metres per unit, got {scale!r}")
         return np.ascontiguousarray(depth)
-
-
-_EIGHT = np.ones((3, 3), bool)
 
 
 def segment_rendered(depth_m: np.ndarray, intr: Intrinsics, mask: np.ndarray | None = None) -> Segmentation:
