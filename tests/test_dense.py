@@ -33,13 +33,28 @@ OFF = dict(model=0.0, silhouette=0.0, data=0.0, orient=0.0, temporal=0.0, limits
 
 # ------------------------------------------------------------------ image kernels
 
-def ft(mask):
+def ft(mask, box=None):
     h, w = mask.shape
-    near_v, near_u = np.empty((h, w), np.int32), np.empty((h, w), np.int32)
+    box = np.array([0, h, 0, w] if box is None else box, np.int64)
+    near_v, near_u = np.full((h, w), -7, np.int32), np.full((h, w), -7, np.int32)
     n = max(h, w)
-    feature_transform(mask, near_v, near_u, np.empty((h, w), np.int32), np.empty(n, np.int32),
-                      np.empty(n + 1), np.empty(n))
+    feature_transform(mask, box, near_v, near_u, np.empty((h, w), np.int32),
+                      np.empty(n, np.int32), np.empty(n + 1), np.empty(n))
     return near_v, near_u
+
+
+def test_feature_transform_in_a_window_around_the_mask():
+    rng = np.random.default_rng(9)
+    mask = np.zeros((60, 90), bool)
+    mask[20:35, 30:50] = rng.random((15, 20)) < 0.3
+    near_v, near_u = ft(mask, [12, 44, 21, 63])
+    v, u = np.mgrid[12:44, 21:63]
+    dist = ndimage.distance_transform_edt(~mask)[12:44, 21:63]
+    np.testing.assert_allclose(np.hypot(v - near_v[12:44, 21:63], u - near_u[12:44, 21:63]),
+                               dist, atol=1e-12)
+    outside = np.ones_like(mask)
+    outside[12:44, 21:63] = False
+    assert (near_v[outside] == -7).all()   # nothing written outside the window
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -59,6 +74,10 @@ def test_feature_transform_of_an_empty_and_a_full_mask():
     near_v, near_u = ft(np.ones((5, 7), bool))
     v, u = np.mgrid[0:5, 0:7]
     assert (near_v == v).all() and (near_u == u).all()
+
+
+def pixels_of(mask):
+    return np.flatnonzero(mask.reshape(-1)).astype(np.int32)
 
 
 def normals_reference(points, mask, step, jump):
@@ -89,15 +108,16 @@ def normals_reference(points, mask, step, jump):
 def test_depth_normals_match_the_reference_and_a_plane():
     rig, pose, truth = posed_truth("cmu_daz/13/13_18.bvh.gz")
     image, mask, _ = rendered(rig, pose, truth)
-    got = np.empty_like(image)
-    depth_normals(image, mask, 2, 0.05, got)
+    got = np.zeros_like(image)
+    depth_normals(image, mask, pixels_of(mask), 2, 0.05, got)
     np.testing.assert_allclose(got, normals_reference(image, mask, 2, 0.05), atol=1e-12)
     # A plane tilted 30° about the vertical: every normal is the plane's.
     intr = rig.intr
     n = np.array([np.sin(np.radians(30)), 0.0, -np.cos(np.radians(30))])
     rays = intr.back_project(np.ones((intr.height, intr.width)))
     plane = rays * ((2.5 * n[2]) / (rays @ n))[..., None]   # through (0, 0, 2.5 m)
-    depth_normals(plane, np.ones(plane.shape[:2], bool), 2, 0.05, got)
+    full = np.ones(plane.shape[:2], bool)
+    depth_normals(plane, full, pixels_of(full), 2, 0.05, got)
     np.testing.assert_allclose(got.reshape(-1, 3), np.broadcast_to(n, (plane[..., 0].size, 3)),
                                atol=1e-9)
 

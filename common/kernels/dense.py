@@ -33,10 +33,12 @@ from common.kernels.posing import pose_matrices
 from common.kernels.qmath import qrot
 
 # One depth frame: mask bool[H,W], points/normals f8[H,W,3] (the person's pixels),
-# near_v/near_u int32[H,W] (nearest person pixel), samples f8[S,3] (the data
+# near_v/near_u int32[H,W] (nearest person pixel, inside box int64[4] = v0 v1 u0 u1
+# only), samples f8[S,3] (the data
 # points pulled onto the model), depth uint16[H,W] the frame (0 = no measurement)
 # with scale (m per unit), fx fy cx cy the intrinsics.
-Image = namedtuple("Image", "mask points normals near_v near_u samples depth scale fx fy cx cy")
+Image = namedtuple("Image", "mask points normals near_v near_u box samples depth scale "
+                            "fx fy cx cy")
 
 # Term weights and scales (floats; common.tracker.dense.DenseWeights documents each).
 Terms = namedtuple("Terms", "model sigma_model gate_model silhouette sigma_sil data sigma_data "
@@ -383,8 +385,12 @@ def _model_terms(rig, surface, image, terms, work, h, b, energies):
         measured = image.depth[v, u] * image.scale
         if measured == 0.0 or measured < z - terms.gate_model:
             continue   # no measurement (shadow, dropout) or something nearer: no evidence
-        nv = image.near_v[v, u]
-        nu = image.near_u[v, u]
+        if image.box[1] <= image.box[0]:
+            continue
+        bv = min(max(v, image.box[0]), image.box[1] - 1)
+        bu = min(max(u, image.box[2]), image.box[3] - 1)
+        nv = image.near_v[bv, bu]
+        nu = image.near_u[bv, bu]
         if nv < 0:
             e_sil += 1.0
             continue

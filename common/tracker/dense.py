@@ -84,6 +84,8 @@ class DenseParams:
     data_window: int = 4          # z-buffer cells around a sample searched for its vertex
     normal_step: int = 2          # px between the neighbours a normal is taken from
     normal_jump: float = 0.05     # m: a larger depth step is an edge, not the surface
+    silhouette_margin: int = 40   # px around the person where nearest person pixels are
+                                  #   known; farther model points use the box's border
     velocity_decay: float = 0.5   # the predicted pose: last + this × (last - the one before)
     weights: DenseWeights = field(default_factory=DenseWeights)
 
@@ -202,12 +204,25 @@ class DenseImage:
                               f"got {mask.dtype} {mask.shape}")
         flat = self._points.reshape(-1, 3)
         flat[pixels] = points
-        depth_normals(self._points, mask, p.normal_step, p.normal_jump, self._normals)
-        feature_transform(mask, self._near_v, self._near_u, *self._scratch)
-        return kernel.Image(mask, self._points, self._normals, self._near_v, self._near_u,
+        pixels = np.ascontiguousarray(pixels, dtype=np.int32)
+        depth_normals(self._points, mask, pixels, p.normal_step, p.normal_jump, self._normals)
+        box = self._box(pixels)
+        feature_transform(mask, box, self._near_v, self._near_u, *self._scratch)
+        return kernel.Image(mask, self._points, self._normals, self._near_v, self._near_u, box,
                             _samples(points, pixels, intr.width, p.n_samples),
                             np.ascontiguousarray(depth, dtype=np.uint16), float(scale),
                             float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy))
+
+
+    def _box(self, pixels: np.ndarray) -> np.ndarray:
+        """The person's bounding box widened by ``silhouette_margin`` px, in the image:
+        (v0, v1, u0, u1).  The silhouette term looks up nearest person pixels there."""
+        intr, m = self.intr, self.params.silhouette_margin
+        if not len(pixels):
+            return np.array([0, 0, 0, 0], np.int64)
+        v, u = pixels // intr.width, pixels % intr.width
+        return np.array([max(v.min() - m, 0), min(v.max() + 1 + m, intr.height),
+                         max(u.min() - m, 0), min(u.max() + 1 + m, intr.width)], np.int64)
 
 
 def _samples(points: np.ndarray, pixels: np.ndarray, width: int, target: int) -> np.ndarray:
@@ -280,7 +295,8 @@ class DenseSolver:
 def _check(p: DenseParams) -> None:
     if not isinstance(p, DenseParams):
         raise EnergyError(f"dense settings must be a DenseParams, got {type(p).__name__}")
-    bad = [n for n in ("n_iter", "n_samples", "zbuf_scale", "normal_step", "data_window")
+    bad = [n for n in ("n_iter", "n_samples", "zbuf_scale", "normal_step", "data_window",
+                       "silhouette_margin")
            if not (isinstance(getattr(p, n), int) and getattr(p, n) >= (0 if n == "n_iter" else 1))]
     bad += [n for n in ("damping", "tol", "subset_cell", "normal_jump")
             if not (math.isfinite(getattr(p, n)) and getattr(p, n) > 0)]

@@ -197,7 +197,7 @@ class Tracker:
             x_db[3:6] = x_s[3:6] = _root_angles(hips)
         clock.lap("lookup")
         # 5 visibility model in X^DB
-        v = self.vis_model.evaluate(x_db)
+        v = self.vis_model.evaluate(x_db, model_extrema=var.generative == "sparse")
         x_db[0:3] += _centroid_shift(seg.centroid, v.depth_centroid)
         if var.fixed_correspondences or not aligned:
             # Baak et al.: fixed correspondences, every parameter active.

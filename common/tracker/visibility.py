@@ -23,6 +23,9 @@ from common.tracker.energy import PoseModel, check_params
 from common.tracker.geodesic import Extrema, extrema_from_depth
 
 ZNEAR = 0.1  # m, as common.render
+# What evaluate(..., model_extrema=False) leaves in place of C_X^M's extrema.
+NO_EXTREMA = Extrema(np.zeros(0, np.int32), np.zeros((0, 3)), np.zeros(0, np.int32),
+                     np.full(5, np.nan), np.zeros(0), -1)
 
 
 class VisibilityError(ValueError):
@@ -90,8 +93,9 @@ class VisibilityModel:
         return np.unique(np.concatenate(chosen)).astype(np.int32) if chosen \
             else np.zeros(0, np.int32)
 
-    def evaluate(self, params) -> Visibility:
-        """Render the mesh in pose ``params`` and derive C_X, V_b, B_vis, X_act, I_X and C_X^M."""
+    def evaluate(self, params, model_extrema: bool = True) -> Visibility:
+        """Render the mesh in pose ``params`` and derive C_X, V_b, B_vis, X_act, I_X and C_X^M
+        (without ``model_extrema`` no C_X^M: empty extrema and model vertices)."""
         clock = [time.perf_counter()]
         params = check_params(params).copy()
         verts = self.pose.skin(params)
@@ -108,10 +112,13 @@ class VisibilityModel:
         centroid = np.empty(3)
         depth_centroid(depth, float(i.fx), float(i.fy), float(i.cx), float(i.cy), centroid)
         clock.append(time.perf_counter())
-        extrema = extrema_from_depth(depth, self.intr, n_extrema=self.n_model_extrema,
-                                     **self.extrema_options)
-        hit = out.vert_id.reshape(-1)[extrema.pixels]
-        model_vertices = hit[part_ok[self.part_of[hit]]].astype(np.int32)
+        if model_extrema:
+            extrema = extrema_from_depth(depth, self.intr, n_extrema=self.n_model_extrema,
+                                         **self.extrema_options)
+            hit = out.vert_id.reshape(-1)[extrema.pixels]
+            model_vertices = hit[part_ok[self.part_of[hit]]].astype(np.int32)
+        else:
+            extrema, model_vertices = NO_EXTREMA, np.zeros(0, np.int32)
         clock.append(time.perf_counter())
         visible_parts = tuple(p for k, p in enumerate(PARTS) if part_ok[k])
         ms = np.diff(clock) * 1e3
