@@ -59,7 +59,7 @@ Surface = namedtuple("Surface", "normals0 subset top rigid dof_start dofs is_tra
 # data rows (diagnostics and the reference tests).
 Work = namedtuple("Work", "pos rot axes mats verts normals facing visible zbuf zid "
                           "acc_w acc_r merged jac touched stamp twist omega_row "
-                          "omega joint_mark joint_list blocks block_b row_vertex row_g row_rw "
+                          "omega joint_mark joint_list blocks block_b cross row_vertex row_g row_rw "
                           "n_rows h b h_try b_try terms terms_try")
 
 # Indices of the per-term energies in Work.terms.
@@ -185,7 +185,8 @@ def add_row(rig, surface, work, i, g0, g1, g2, r, weight, h, b):
     top joint here and spread over the DOFs once per build
     (:func:`_spread_blocks`).  The DOFs of joints below the top (a blended
     vertex's deeper skinning joints) carry only part of the vertex: their
-    entries and products are added explicitly.
+    entries and their products among themselves are added explicitly, their
+    products with the DOFs above as w J_k ω per top joint (spread alike).
     """
     n_rows = work.n_rows[0]
     if n_rows < work.row_vertex.shape[0]:
@@ -248,24 +249,18 @@ def _partial_rows(rig, surface, work, i, top, g0, g1, g2, r, weight, h, b):
                       + tw[c, 3] * omega[a, 3] + tw[c, 4] * omega[a, 4] + tw[c, 5] * omega[a, 5])
             touched[n] = c
             n += 1
-    if n == 0:
-        return
-    n_all = n
-    a = top
-    while a >= 0:
-        for s in range(surface.dof_start[a], surface.dof_start[a + 1]):
-            c = surface.dofs[s]
-            jac[c] = _dot6(tw, c, work.omega_row)
-            touched[n_all] = c
-            n_all += 1
-        a = rig.parents[a]
+    o, cross = work.omega_row, work.cross
     for p in range(n):
         k = touched[p]
         wk = weight * jac[k]
         b[k] += wk * r
-        for q in range(p, n_all):
+        for q in range(p, n):
             c = touched[q]
             h[k, c] += wk * jac[c]
+        # With every DOF l at or above the top joint: w J_k (twist_l · ω), summed as
+        # w J_k ω per top joint and spread once per build (_spread_blocks).
+        for e in range(6):
+            cross[k, top, e] += wk * o[e]
 
 
 @nb.njit(cache=True)
@@ -282,7 +277,8 @@ def _symmetrise(h):
 @nb.njit(cache=True)
 def _spread_blocks(rig, surface, work, h, b):
     """The per-top-joint sums of the rows' w ω ωᵀ (and w r ω) summed over subtrees,
-    then H_kl += twist_kᵀ S_j twist_l for DOF l of joint j and DOF k of j or above."""
+    then H_kl += twist_kᵀ S_j twist_l for DOF l of joint j and DOF k of j or above;
+    likewise the blended rows' w J_k ω of their deeper DOFs k: H_kl += twist_l · C_kj."""
     blocks, block_b, tw = work.blocks, work.block_b, work.twist
     for j in range(rig.parents.shape[0] - 1, 0, -1):
         p = rig.parents[j]
@@ -290,10 +286,21 @@ def _spread_blocks(rig, surface, work, h, b):
             block_b[p, a] += block_b[j, a]
             for c in range(6):
                 blocks[p, a, c] += blocks[j, a, c]
+    cross = work.cross
+    n_dofs = cross.shape[0]
+    for j in range(rig.parents.shape[0] - 1, 0, -1):
+        p = rig.parents[j]
+        for k in range(n_dofs):
+            for e in range(6):
+                cross[k, p, e] += cross[k, j, e]
     s_tw = np.empty(6)
     for j in range(rig.parents.shape[0]):
         for sl in range(surface.dof_start[j], surface.dof_start[j + 1]):
             l = surface.dofs[sl]
+            for k in range(n_dofs):
+                h[k, l] += (tw[l, 0] * cross[k, j, 0] + tw[l, 1] * cross[k, j, 1]
+                            + tw[l, 2] * cross[k, j, 2] + tw[l, 3] * cross[k, j, 3]
+                            + tw[l, 4] * cross[k, j, 4] + tw[l, 5] * cross[k, j, 5])
             b[l] += (tw[l, 0] * block_b[j, 0] + tw[l, 1] * block_b[j, 1] + tw[l, 2] * block_b[j, 2]
                      + tw[l, 3] * block_b[j, 3] + tw[l, 4] * block_b[j, 4]
                      + tw[l, 5] * block_b[j, 5])
@@ -329,6 +336,7 @@ def build(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, pa
     energies[:] = 0.0
     work.blocks[:] = 0.0
     work.block_b[:] = 0.0
+    work.cross[:] = 0.0
     work.n_rows[0] = 0
     splat_visibility(surface.subset, work.verts, work.normals, image.fx, image.fy, image.cx,
                      image.cy, terms.visible_tol, work.zbuf, work.zid, work.facing, work.visible)
@@ -458,21 +466,35 @@ def _data_term(rig, surface, image, terms, work, h, b, energies):
 @nb.njit(cache=True, inline="always")
 def _nearest_in_window(zid, visible, verts, q, fx, fy, cx, cy, radius):
     """The seen vertex nearest to q among the front-most splats within ``radius``
-    z-buffer cells of q's own cell; -1 if there is none."""
+    z-buffer cells of q's own cell; -1 if there is none.
+
+    Rings of growing radius; a vertex in ring r lies at least (r - 1) cells
+    (at q's depth) beside q, so the search stops once that exceeds the best.
+    """
     u, v = _cell(q[0], q[1], q[2], fx, fy, cx, cy, zid.shape)
     if u < 0:
         return -1
     h, w = zid.shape
+    cell_m = (2.0 * cx + 1.0) / w * q[2] / fx
     best = -1
     best_d = np.inf
-    for vv in range(max(v - radius, 0), min(v + radius + 1, h)):
-        for uu in range(max(u - radius, 0), min(u + radius + 1, w)):
-            k = zid[vv, uu]
-            if k >= 0 and visible[k]:
-                d = (verts[k, 0] - q[0]) ** 2 + (verts[k, 1] - q[1]) ** 2 \
-                    + (verts[k, 2] - q[2]) ** 2
-                if d < best_d:
-                    best, best_d = k, d
+    for r in range(radius + 1):
+        if best >= 0 and ((r - 1) * cell_m) ** 2 > best_d:
+            break
+        for vv in range(v - r, v + r + 1):
+            if vv < 0 or vv >= h:
+                continue
+            edge = vv == v - r or vv == v + r
+            step = 1 if edge else 2 * r
+            for uu in range(u - r, u + r + 1, max(step, 1)):
+                if uu < 0 or uu >= w:
+                    continue
+                k = zid[vv, uu]
+                if k >= 0 and visible[k]:
+                    d = (verts[k, 0] - q[0]) ** 2 + (verts[k, 1] - q[1]) ** 2 \
+                        + (verts[k, 2] - q[2]) ** 2
+                    if d < best_d:
+                        best, best_d = k, d
     return best
 
 

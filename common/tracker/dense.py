@@ -171,7 +171,7 @@ def new_work(model: PoseModel, intr: Intrinsics, params: DenseParams) -> kernel.
         jac=np.empty(p), touched=np.empty(p, np.int32), stamp=np.zeros(1, np.int64),
         twist=np.empty((p, 6)), omega_row=np.empty(6), omega=np.empty((nj, 6)),
         joint_mark=np.zeros(nj, np.int64), joint_list=np.empty(nj, np.int32),
-        blocks=np.empty((nj, 6, 6)), block_b=np.empty((nj, 6)),
+        blocks=np.empty((nj, 6, 6)), block_b=np.empty((nj, 6)), cross=np.empty((p, nj, 6)),
         row_vertex=np.empty(n_log, np.int32), row_g=np.empty((n_log, 3)),
         row_rw=np.empty((n_log, 2)), n_rows=np.zeros(1, np.int64),
         h=np.empty((p, p)), b=np.empty(p), h_try=np.empty((p, p)), b_try=np.empty(p),
