@@ -14,7 +14,6 @@ from common.kernels import dense as kernel
 from common.kernels.depth_image import depth_normals, feature_transform
 from common.render import new_result, render_into
 from common.sensors import IMU_NAMES, virtual_sensors
-from common.sim.synthesis import synthesize
 from common.body import BodyModel
 from common.skeleton import EVAL_INDEX, JOINTS, N_PARAMS, Skeleton
 from common.tracker.database import PoseDatabase
@@ -25,7 +24,7 @@ from common.wire.recording import RecordingReader
 from common.tracker.pipeline import TrackerSettings
 from mocap_scene import HIPS_Z_M, posed_truth
 from stack import STACK_DB_CLIPS
-from test_hdbi import track
+from test_hdbi import recording, track  # noqa: F401 (recording: 13_09, drinking, 2 s)
 
 ALL = np.arange(N_PARAMS, dtype=np.int32)
 OFF = dict(model=0.0, silhouette=0.0, data=0.0, orient=0.0, temporal=0.0, limits=0.0)
@@ -257,23 +256,14 @@ def test_every_weight_zero_leaves_the_start(scene):
 
 # ------------------------------------------------------------------ end to end
 
-@pytest.fixture(scope="module")
-def drink(tmp_path_factory):
-    data = config.data_dir()
-    out = tmp_path_factory.mktemp("rec") / "drink.rec"
-    synthesize(data / "mocap/cmu_daz/13/13_09.bvh.gz", out, data=data, seed=3, start=1.0,
-               seconds=2.0, show_progress=False)
-    return out
-
-
-def test_a_held_out_clip_tracks_end_to_end(drink):
+def test_a_held_out_clip_tracks_end_to_end(recording):
     """13_09 (drinking) is in none of the database's clips."""
     db = PoseDatabase.build(config.data_dir(), clips=STACK_DB_CLIPS, progress=False)
-    params, states = track(drink, db, "dense")
+    params, states = track(recording, db, "dense")
     assert states.count("tracking") > 40
-    truth = [schema.decode(p) for _, _, p in RecordingReader(drink)]
+    truth = [schema.decode(p) for _, _, p in RecordingReader(recording)]
     truth = [m for m in truth if getattr(m, "type", None) == "truth"]
-    reader = RecordingReader(drink)
+    reader = RecordingReader(recording)
     pose = PoseModel(BodyModel.load("tracker").fit(Skeleton.from_meta(reader.meta["actor"])))
     assert len(truth) == len(params) and truth[0].joints == JOINTS
     err = np.array([np.linalg.norm(pose.joints(p)[0][EVAL_INDEX] - t.position[EVAL_INDEX],

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from mocap_scene import posed_truth
-from common.kernels.descent import _limit
+from common.kernels.descent import limit_value
 from common.render import render
 from common.sim.depth_model import DEPTH_SCALE, DepthSensorModel
 from common.skeleton import DOF_NAMES, EVAL_INDEX, LIMITS, N_PARAMS
@@ -103,9 +103,9 @@ def test_full_circle_angles_wrap_others_clamp(scene):
     limited = scene.solver.limit(x)
     assert limited[heading] == pytest.approx(-np.pi + 0.1)
     assert limited[knee] == LIMITS[knee, 1]
-    assert _limit(np.pi + 0.1, -np.pi, np.pi, True) == pytest.approx(-np.pi + 0.1)
-    assert _limit(-np.pi - 0.1, -np.pi, np.pi, True) == pytest.approx(np.pi - 0.1)
-    assert _limit(2.0, -1.0, 1.0, False) == 1.0
+    assert limit_value(np.pi + 0.1, -np.pi, np.pi, True) == pytest.approx(-np.pi + 0.1)
+    assert limit_value(-np.pi - 0.1, -np.pi, np.pi, True) == pytest.approx(np.pi - 0.1)
+    assert limit_value(2.0, -1.0, 1.0, False) == 1.0
 
 
 def test_only_active_params_move(scene):

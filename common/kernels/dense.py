@@ -29,7 +29,8 @@ from collections import namedtuple
 import numba as nb
 import numpy as np
 
-from common.kernels.posing import pose_matrices
+from common.kernels.descent import limit_value
+from common.kernels.posing import pose_matrices, skin_vertex
 from common.kernels.qmath import qrot
 
 # One depth frame: mask bool[H,W], points/normals f8[H,W,3] (the person's pixels),
@@ -81,21 +82,18 @@ def pose_surface(rig, surface, params, work):
     pose_matrices(rig, params, work.pos, work.rot, work.axes, work.mats)
     verts, w_idx, w_val, mats, n0 = rig.verts, rig.w_idx, rig.w_val, work.mats, surface.normals0
     for i in surface.subset:
-        x, y, z = verts[i, 0], verts[i, 1], verts[i, 2]
+        work.verts[i, 0], work.verts[i, 1], work.verts[i, 2] = skin_vertex(verts, w_idx, w_val,
+                                                                           mats, i)
         a, b, c = n0[i, 0], n0[i, 1], n0[i, 2]
-        ox = oy = oz = nx = ny = nz = 0.0
+        nx = ny = nz = 0.0
         for k in range(w_idx.shape[1]):
             w = w_val[i, k]
             if w == 0.0:
                 continue
             j = w_idx[i, k]
-            ox += w * (mats[j, 0, 0] * x + mats[j, 0, 1] * y + mats[j, 0, 2] * z + mats[j, 0, 3])
-            oy += w * (mats[j, 1, 0] * x + mats[j, 1, 1] * y + mats[j, 1, 2] * z + mats[j, 1, 3])
-            oz += w * (mats[j, 2, 0] * x + mats[j, 2, 1] * y + mats[j, 2, 2] * z + mats[j, 2, 3])
             nx += w * (mats[j, 0, 0] * a + mats[j, 0, 1] * b + mats[j, 0, 2] * c)
             ny += w * (mats[j, 1, 0] * a + mats[j, 1, 1] * b + mats[j, 1, 2] * c)
             nz += w * (mats[j, 2, 0] * a + mats[j, 2, 1] * b + mats[j, 2, 2] * c)
-        work.verts[i, 0], work.verts[i, 1], work.verts[i, 2] = ox, oy, oz
         norm = math.sqrt(nx * nx + ny * ny + nz * nz)
         if norm > 0.0:
             nx, ny, nz = nx / norm, ny / norm, nz / norm
@@ -210,6 +208,7 @@ def add_row(rig, surface, work, i, g0, g1, g2, r, weight, h, b):
 
 @nb.njit(cache=True, inline="always")
 def _partial_rows(rig, surface, work, i, top, g0, g1, g2, r, weight, h, b):
+    """The entries of a blended vertex's DOFs below its top joint (see add_row)."""
     work.stamp[0] += 1
     stamp = work.stamp[0]
     omega, mark, plist = work.omega, work.joint_mark, work.joint_list
@@ -625,13 +624,6 @@ def damped_step(h, b, active, damping, step):
     return True
 
 
-@nb.njit(cache=True, inline="always")
-def _limit(value, lo, hi, wrap):
-    if wrap:
-        return lo + (value - lo) % (hi - lo)
-    return min(max(value, lo), hi)
-
-
 @nb.njit(cache=True)
 def solve(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, x, active,
           n_iter, damping0, tol, work, history):
@@ -653,7 +645,7 @@ def solve(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, x,
     for it in range(n_iter):
         if damped_step(work.h, work.b, active, damping, step):
             for c in range(x.shape[0]):
-                trial[c] = _limit(x[c] + step[c], lo[c], hi[c], wrap[c])
+                trial[c] = limit_value(x[c] + step[c], lo[c], hi[c], wrap[c])
             e = build(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, trial,
                       work, work.h_try, work.b_try, work.terms_try)
             if e < energy:

@@ -24,7 +24,8 @@ from common.kernels.energy import energy_gradient, track
 
 
 @nb.njit(cache=True, inline="always")
-def _limit(value, lo, hi, wrap):
+def limit_value(value, lo, hi, wrap):
+    """value inside [lo, hi]: wrapped when the range is a full circle, else clamped."""
     if wrap:
         return lo + (value - lo) % (hi - lo)
     return min(max(value, lo), hi)
@@ -82,8 +83,8 @@ def descend(rig, cloud, model_vertices, coarse, allowed, extrema, orient, x, act
                 g = 0.0
             prev[a] = g
             if g > 0.0:
-                x[a] = _limit(x[a] - step[a], lo[a], hi[a], wrap[a])
+                x[a] = limit_value(x[a] - step[a], lo[a], hi[a], wrap[a])
             elif g < 0.0:
-                x[a] = _limit(x[a] + step[a], lo[a], hi[a], wrap[a])
+                x[a] = limit_value(x[a] + step[a], lo[a], hi[a], wrap[a])
     x[:] = best_x
     return best

@@ -35,7 +35,8 @@ from common.kernels import dense as kernel
 from common.kernels.depth_image import depth_normals, feature_transform
 from common.kernels.energy import Orient
 from common.skeleton import LIMITS, N_PARAMS
-from common.tracker.energy import EnergyError, PoseModel, check_orient, check_params
+from common.tracker.energy import (EnergyError, PoseModel, check_orient, check_params,
+                                   coarse_vertices)
 
 TERM_NAMES = ("model", "silhouette", "data", "orient", "temporal", "limits")
 
@@ -112,13 +113,6 @@ def rest_normals(verts: np.ndarray, tris: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(out / np.where(norm > 0, norm, 1.0))
 
 
-def spread_subset(verts: np.ndarray, cell: float) -> np.ndarray:
-    """One vertex per occupied cube of edge ``cell`` (the first in index order), sorted."""
-    keys = np.floor((verts - verts.min(axis=0)) / cell).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
-    return np.sort(first).astype(np.int32)
-
-
 def surface_of(model: PoseModel, subset_cell: float) -> kernel.Surface:
     """The constant per-vertex and per-joint data of the dense rows for ``model``."""
     rig, mesh = model.rig, model.fitted.model
@@ -141,8 +135,8 @@ def surface_of(model: PoseModel, subset_cell: float) -> kernel.Surface:
     dof_start = np.concatenate([[0], np.cumsum([len(d) for d in per_joint])]).astype(np.int32)
     is_trans = np.zeros(N_PARAMS, np.bool_)
     is_trans[rig.trans] = True
-    return kernel.Surface(rest_normals(mesh.verts, mesh.tris), spread_subset(mesh.verts,
-                                                                             subset_cell),
+    return kernel.Surface(rest_normals(mesh.verts, mesh.tris),
+                          coarse_vertices(mesh.verts, subset_cell),
                           top, rigid, dof_start, np.concatenate(per_joint).astype(np.int32),
                           is_trans)
 

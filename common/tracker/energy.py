@@ -70,7 +70,7 @@ def _adjacency(tris: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarra
     return start, edges[:, 1].astype(np.int32)
 
 
-def _coarse_vertices(verts: np.ndarray, cell: float) -> np.ndarray:
+def coarse_vertices(verts: np.ndarray, cell: float) -> np.ndarray:
     """One vertex per occupied cube of edge ``cell`` (the first in index order), sorted."""
     keys = np.floor((verts - verts.min(axis=0)) / cell).astype(np.int64)
     _, first = np.unique(keys, axis=0, return_index=True)
@@ -103,7 +103,7 @@ class PoseModel:
         self.work = new_work(self.rig)
         self.all_vertices = np.arange(len(self.rig.verts), dtype=np.int32)
         # Where the solver's walks for Eq. 5 start: the nearest of these (about 1 in 8).
-        self.coarse = _coarse_vertices(self.rig.verts, COARSE_CELL)
+        self.coarse = coarse_vertices(self.rig.verts, COARSE_CELL)
 
     @property
     def n_vertices(self) -> int:
