@@ -4,9 +4,10 @@ Stages: 1 segmentation, 2 geodesic extrema, 3 global orientation from the
 root IMU, 4 optical / inertial database lookup and their selection, 5
 visibility model in X^DB, 6 two local optimisations (from X^DB and X^last),
 7 late fusion.  What a variant switches on or off is a record of
-:mod:`common.tracker.variants` (hdb, the paper's method; hdbi, hdbr beyond
-it; odb, idb, depth, imu for the paper's comparison); :meth:`Tracker.process`
-runs the stages in order and reads that record.
+:mod:`common.tracker.variants` (hdb, the paper's method; hdbi, hdbr and
+dense beyond it, dense with stage 6 of :mod:`common.tracker.dense`; odb, idb,
+depth, imu for the paper's comparison); :meth:`Tracker.process` runs the
+stages in order and reads that record.
 
 Initialisation (t0): the camera↔IMU heading is unknown until the person faces
 the camera.  Until then every IMU variant tracks as ``depth`` does, with the
