@@ -34,7 +34,8 @@ PLOT_JOINTS = ("Head", "LeftHand", "RightHand", "LeftForeArm", "RightForeArm",
 def add_parser(sub) -> None:
     p = sub.add_parser("eval", help="track recordings offline and score them against truth")
     p.add_argument("recordings", nargs="+", metavar="REC")
-    p.add_argument("--variant", choices=VARIANTS, default=DEFAULT_VARIANT)
+    p.add_argument("--variant", choices=VARIANTS, default=DEFAULT_VARIANT,
+                   help=f"tracker variant (default: {DEFAULT_VARIANT})")
     p.add_argument("--json", metavar="OUT", help="write the figures as JSON")
     p.add_argument("--poses-out", metavar="REC",
                    help="write the tracked poses (one recording; with several inputs, "

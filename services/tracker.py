@@ -190,7 +190,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--id", default=DEFAULT_ID,
                    help=f"tracker name: pose/calibrate/info/alive key (default: {DEFAULT_ID})")
     p.add_argument("--variant", choices=VARIANTS, default=DEFAULT_VARIANT,
-                   help="tracker variant (default: hdb, the full method)")
+                   help=f"tracker variant (default: {DEFAULT_VARIANT}; dense is the most "
+                        "accurate, below the 120 frames/s budget; docs/benchmark.md)")
     g = p.add_argument_group("actor (the person's skeleton; default: the skeleton of the "
                              "demo's synthetic clip, what the synthetic gateways render)")
     x = g.add_mutually_exclusive_group()

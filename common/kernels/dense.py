@@ -197,11 +197,12 @@ def add_row(rig, surface, work, i, g0, g1, g2, r, weight, h, b):
     o[0], o[1], o[2] = y * g2 - z * g1, z * g0 - x * g2, x * g1 - y * g0
     o[3], o[4], o[5] = g0, g1, g2
     top = surface.top[i]
+    block, block_b = work.blocks[top], work.block_b[top]
     for a in range(6):
         wa = weight * o[a]
-        work.block_b[top, a] += wa * r
+        block_b[a] += wa * r
         for c in range(6):
-            work.blocks[top, a, c] += wa * o[c]
+            block[a, c] += wa * o[c]
     if not surface.rigid[i]:
         _partial_rows(rig, surface, work, i, top, g0, g1, g2, r, weight, h, b)
 
@@ -357,10 +358,11 @@ def _model_terms(rig, surface, image, terms, work, h, b, energies):
     (silhouette).  A pixel without a measurement or with something nearer is no
     evidence either way."""
     hh, ww = image.mask.shape
-    verts, normals = work.verts, work.normals
+    verts, visible, subset = work.verts, work.visible, surface.subset
+    mask, points, normals, depth = image.mask, image.points, image.normals, image.depth
     n_vis = 0
-    for s in range(surface.subset.shape[0]):
-        n_vis += work.visible[surface.subset[s]]
+    for s in range(subset.shape[0]):
+        n_vis += visible[subset[s]]
     if n_vis == 0:
         return
     w_model = terms.model / (n_vis * terms.sigma_model ** 2)
@@ -368,28 +370,28 @@ def _model_terms(rig, surface, image, terms, work, h, b, energies):
     e_model = 0.0
     e_sil = 0.0
     fx, fy, cx, cy = image.fx, image.fy, image.cx, image.cy
-    for s in range(surface.subset.shape[0]):
-        i = surface.subset[s]
-        if not work.visible[i]:
+    for s in range(subset.shape[0]):
+        i = subset[s]
+        if not visible[i]:
             continue
         x, y, z = verts[i, 0], verts[i, 1], verts[i, 2]
         u = int(math.floor(cx - fx * x / z + 0.5))
         v = int(math.floor(cy - fy * y / z + 0.5))
         inside = 0 <= u < ww and 0 <= v < hh
-        if inside and image.mask[v, u]:
-            if abs(z - image.points[v, u, 2]) > terms.gate_model:
+        if inside and mask[v, u]:
+            px, py, pz = points[v, u, 0], points[v, u, 1], points[v, u, 2]
+            if abs(z - pz) > terms.gate_model:
                 e_model += 1.0   # an occluder, or a part the data do not show here
                 continue
-            g0, g1, g2 = image.normals[v, u, 0], image.normals[v, u, 1], image.normals[v, u, 2]
-            r = g0 * (x - image.points[v, u, 0]) + g1 * (y - image.points[v, u, 1]) \
-                + g2 * (z - image.points[v, u, 2])
+            g0, g1, g2 = normals[v, u, 0], normals[v, u, 1], normals[v, u, 2]
+            r = g0 * (x - px) + g1 * (y - py) + g2 * (z - pz)
             rho, rw = _rho(r * r / terms.sigma_model ** 2)
             e_model += rho
             add_row(rig, surface, work, i, g0, g1, g2, r, w_model * rw, h, b)
             continue
         if not inside:
             continue
-        measured = image.depth[v, u] * image.scale
+        measured = depth[v, u] * image.scale
         if measured == 0.0 or measured < z - terms.gate_model:
             continue   # no measurement (shadow, dropout) or something nearer: no evidence
         if image.box[1] <= image.box[0]:
