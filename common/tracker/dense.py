@@ -95,10 +95,10 @@ class DenseParams:
 class DenseResult:
     params: np.ndarray     # (42,) optimised pose
     energy: float          # dense energy at params (fresh associations)
-    start_energy: float
+    start_energy: float    # ... at the (limited) start pose
     terms: dict            # term -> energy at params
     history: np.ndarray    # (n_iter + 1,) kept energy per iteration
-    ms: float
+    ms: float              # wall time of the solve
 
 
 def rest_normals(verts: np.ndarray, tris: np.ndarray) -> np.ndarray:
@@ -206,7 +206,6 @@ class DenseImage:
                             _samples(points, pixels, intr.width, p.n_samples),
                             np.ascontiguousarray(depth, dtype=np.uint16), float(scale),
                             float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy))
-
 
     def _box(self, pixels: np.ndarray) -> np.ndarray:
         """The person's bounding box widened by ``silhouette_margin`` px, in the image:
