@@ -198,6 +198,19 @@ def test_normal_equations_match_finite_differences(scene, terms):
     np.testing.assert_allclose(b, rows.T @ (wt * r), rtol=1e-5, atol=1e-6 * np.abs(b).max())
 
 
+def test_scoring_without_rows_gives_the_same_energies(scene):
+    """The solve's last trial is scored without building equations."""
+    solver = solver_with(scene, model=1.0, silhouette=0.5, data=2.0, temporal=0.1, limits=1.0)
+    s, w = solver, solver.work
+    x = solver.limit(scene.start)
+    full, _, _ = built(solver, x, scene.image, prior=scene.truth)
+    terms = w.terms.copy()
+    scored = kernel.build(s.model.rig, s.surface, scene.image, NO_ORIENTATION, scene.truth, True,
+                          s._lo, s._hi, s._wrap, s.terms, x, w, w.h, w.b, w.terms, False)
+    assert scored == full
+    np.testing.assert_array_equal(w.terms, terms)
+
+
 def test_orientation_rows_match_finite_differences(scene):
     solver = solver_with(scene, orient=1.0)
     readings = virtual_sensors(scene.pose.joints(scene.truth)[1][None])[0]

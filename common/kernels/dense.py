@@ -319,7 +319,7 @@ def _spread_blocks(rig, surface, work, h, b):
 
 @nb.njit(cache=True)
 def build(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, params, work,
-          h, b, energies):
+          h, b, energies, rows=True):
     """Associate in pose ``params`` and build the normal equations there.
 
     Fills h f8[P,P] = JᵀWJ, b f8[P] = JᵀWr (W: each row's weight with its
@@ -327,7 +327,9 @@ def build(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, pa
     energy.  orient: :data:`common.kernels.energy.Orient` (weights: the
     relative weight of each axis, 0 = off); prior f8[P] the velocity-
     predicted pose the temporal term pulls towards (when ``has_prior``);
-    lo/hi/wrap the parameter limits.
+    lo/hi/wrap the parameter limits.  Without ``rows`` only the energies are
+    right (h, b and the row log are left partial): the solve's last trial
+    needs no equations.
     """
     pose_surface(rig, surface, params, work)
     twists(rig, surface, work)
@@ -340,18 +342,19 @@ def build(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, pa
     work.n_rows[0] = 0
     splat_visibility(surface.subset, work.verts, work.normals, image.fx, image.fy, image.cx,
                      image.cy, terms.visible_tol, work.zbuf, work.zid, work.facing, work.visible)
-    _model_terms(rig, surface, image, terms, work, h, b, energies)
-    _data_term(rig, surface, image, terms, work, h, b, energies)
+    _model_terms(rig, surface, image, terms, work, h, b, energies, rows)
+    _data_term(rig, surface, image, terms, work, h, b, energies, rows)
     if orient.joints.shape[0] > 0 and terms.orient > 0.0:
         energies[E_ORIENT] = _orient_term(rig, orient, terms, work, h, b)
-    _spread_blocks(rig, surface, work, h, b)
+    if rows:
+        _spread_blocks(rig, surface, work, h, b)
     _prior_terms(params, prior, has_prior, lo, hi, wrap, terms, h, b, energies)
     _symmetrise(h)
     return energies.sum()
 
 
 @nb.njit(cache=True)
-def _model_terms(rig, surface, image, terms, work, h, b, energies):
+def _model_terms(rig, surface, image, terms, work, h, b, energies, rows):
     """Model -> data: each visible vertex of the subset against the observed surface
     at its pixel (point-to-plane, gated in depth), or, where the camera measured
     the background behind it, towards the nearest person pixel's ray
@@ -387,7 +390,8 @@ def _model_terms(rig, surface, image, terms, work, h, b, energies):
             r = g0 * (x - px) + g1 * (y - py) + g2 * (z - pz)
             rho, rw = _rho(r * r / terms.sigma_model ** 2)
             e_model += rho
-            add_row(rig, surface, work, i, g0, g1, g2, r, w_model * rw, h, b)
+            if rows:
+                add_row(rig, surface, work, i, g0, g1, g2, r, w_model * rw, h, b)
             continue
         if not inside:
             continue
@@ -411,14 +415,15 @@ def _model_terms(rig, surface, image, terms, work, h, b, energies):
         rv = y + gv * z
         rho, rw = _rho((ru * ru + rv * rv) / terms.sigma_sil ** 2)
         e_sil += rho
-        add_row(rig, surface, work, i, 1.0, 0.0, gu, ru, w_sil * rw, h, b)
-        add_row(rig, surface, work, i, 0.0, 1.0, gv, rv, w_sil * rw, h, b)
+        if rows:
+            add_row(rig, surface, work, i, 1.0, 0.0, gu, ru, w_sil * rw, h, b)
+            add_row(rig, surface, work, i, 0.0, 1.0, gv, rv, w_sil * rw, h, b)
     energies[E_MODEL] = terms.model * e_model / n_vis
     energies[E_SIL] = terms.silhouette * e_sil / n_vis
 
 
 @nb.njit(cache=True)
-def _data_term(rig, surface, image, terms, work, h, b, energies):
+def _data_term(rig, surface, image, terms, work, h, b, energies, rows):
     """Data -> model: each sample to the nearest seen vertex among the front-most
     splats around its pixel (a projective search, no spatial index), point-to-plane
     on the model's normal there, gated by the distance."""
@@ -448,6 +453,8 @@ def _data_term(rig, surface, image, terms, work, h, b, energies):
         r = normals[i, 0] * dx + normals[i, 1] * dy + normals[i, 2] * dz
         rho, rw = _rho(r * r / terms.sigma_data ** 2)
         e += rho
+        if not rows:
+            continue
         # Rows of one vertex share g (its normal): Σ w_s J r_s = J Σ w_s r_s and
         # Σ w_s J Jᵀ = (Σ w_s) J Jᵀ, so they enter as one row.
         if acc_w[i] == 0.0:
@@ -635,7 +642,8 @@ def solve(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, x,
     equations there; a trial with lower energy is kept and the damping cut,
     otherwise the damping grows and the step is taken again from the kept
     pose's equations; a kept step that lowers the energy by less than ``tol`` of
-    it ends the solve.  history f8[n_iter+1]: the kept energy per iteration.
+    it ends the solve.  The last iteration's trial is only scored: no step
+    follows it.  history f8[n_iter+1]: the kept energy per iteration.
     Returns the energy of the pose left in x (its terms in work.terms).
     """
     energy = build(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, x, work,
@@ -649,7 +657,7 @@ def solve(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, x,
             for c in range(x.shape[0]):
                 trial[c] = limit_value(x[c] + step[c], lo[c], hi[c], wrap[c])
             e = build(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, trial,
-                      work, work.h_try, work.b_try, work.terms_try)
+                      work, work.h_try, work.b_try, work.terms_try, it < n_iter - 1)
             if e < energy:
                 converged = energy - e < tol * energy
                 energy = e
