@@ -11,9 +11,9 @@ vertex that joint m below j carries, w_m M_m v0, by a_k × (M_m v0 - p_j), so
 
 With the twist of DOF k, ξ_k = (a_k, p_j × a_k), and ω = (v × g, g) this is
 ξ_k · ω for every DOF at or above the joints that skin the vertex, so the
-rows' share of JᵀWJ is summed as 6×6 blocks w ω ωᵀ per joint and spread over
-the DOFs once per build (:func:`add_row`); only a blended vertex's deeper
-joints get entries of their own.  The IMU rows (an axis fixed in bone b,
+rows' share of JᵀWJ is summed as 6×6 blocks w ω ωᵀ per joint and spread
+over the DOFs once per build (:func:`rows_into_equations`); only a blended
+vertex's deeper joints get entries of their own.  The IMU rows (an axis fixed in bone b,
 rotated by the bone's global rotation, against the measured axis) have
 ∂d/∂θ_k = a_k × d; the temporal and limit rows are per parameter.  Terms are robust
 (Geman–McClure ρ(s) = s²/(1+s²) of the residual in units of its scale,
@@ -56,8 +56,9 @@ Surface = namedtuple("Surface", "normals0 subset top rigid dof_start dofs is_tra
 
 # Scratch of one solve (common.tracker.dense.new_work sizes it).
 # The row log (row_vertex int32[R], row_g f8[R,3], row_rw f8[R,2] value and
-# weight, n_rows int64[1], rows past R counted, not logged) records the last build's
-# data rows (diagnostics and the reference tests).
+# weight, n_rows int64[1]) holds the build's data rows (R: three per vertex of
+# the subset, the most a build makes: two silhouette rows and one merged
+# data -> model row).
 Work = namedtuple("Work", "pos rot axes mats verts normals facing visible zbuf zid "
                           "acc_w acc_r merged jac touched stamp twist omega_row "
                           "omega joint_mark joint_list blocks block_b cross row_vertex row_g row_rw "
@@ -173,9 +174,24 @@ def _dot6(tw, c, o):
             + tw[c, 4] * o[4] + tw[c, 5] * o[5])
 
 
-@nb.njit(cache=True, inline="always")
-def add_row(rig, surface, work, i, g0, g1, g2, r, weight, h, b):
-    """One row r = g · v_i - c (value r, weight w) into the normal equations.
+@nb.njit(cache=True)
+def add_row(row_vertex, row_g, row_rw, n_rows, i, g0, g1, g2, r, weight):
+    """Log one row r = g · v_i - c (value r, weight w); :func:`rows_into_equations`
+    adds the build's rows to the normal equations in one pass.  The term loops
+    call this with the log's arrays, never the Work tuple: handing a tuple of
+    arrays to a function costs a reference count per array, several times a
+    row's arithmetic."""
+    n = n_rows[0]
+    if n < row_vertex.shape[0]:   # always, as new_work sizes the log; never past it
+        row_vertex[n] = i
+        row_g[n, 0], row_g[n, 1], row_g[n, 2] = g0, g1, g2
+        row_rw[n, 0], row_rw[n, 1] = r, weight
+        n_rows[0] = n + 1
+
+
+@nb.njit(cache=True)
+def rows_into_equations(rig, surface, work, h, b):
+    """The logged rows into the normal equations.
 
     With ω = (v × g, g) every DOF of a joint at or above the vertex's top
     joint (the deepest joint above all its skinning joints) has the entry
@@ -186,39 +202,43 @@ def add_row(rig, surface, work, i, g0, g1, g2, r, weight, h, b):
     entries and their products among themselves are added explicitly, their
     products with the DOFs above as w J_k ω per top joint (spread alike).
     """
-    n_rows = work.n_rows[0]
-    if n_rows < work.row_vertex.shape[0]:
-        work.row_vertex[n_rows] = i
-        work.row_g[n_rows, 0], work.row_g[n_rows, 1], work.row_g[n_rows, 2] = g0, g1, g2
-        work.row_rw[n_rows, 0], work.row_rw[n_rows, 1] = r, weight
-    work.n_rows[0] = n_rows + 1
-    x, y, z = work.verts[i, 0], work.verts[i, 1], work.verts[i, 2]
-    o = work.omega_row
-    o[0], o[1], o[2] = y * g2 - z * g1, z * g0 - x * g2, x * g1 - y * g0
-    o[3], o[4], o[5] = g0, g1, g2
-    top = surface.top[i]
-    block, block_b = work.blocks[top], work.block_b[top]
-    for a in range(6):
-        wa = weight * o[a]
-        block_b[a] += wa * r
-        for c in range(6):
-            block[a, c] += wa * o[c]
-    if not surface.rigid[i]:
-        _partial_rows(rig, surface, work, i, top, g0, g1, g2, r, weight, h, b)
+    verts, top_of, rigid = work.verts, surface.top, surface.rigid
+    blocks, block_b, o = work.blocks, work.block_b, work.omega_row
+    row_vertex, row_g, row_rw = work.row_vertex, work.row_g, work.row_rw
+    rest, w_idx, w_val, parents, mats = rig.verts, rig.w_idx, rig.w_val, rig.parents, work.mats
+    dof_start, dofs, tw = surface.dof_start, surface.dofs, work.twist
+    omega, mark, plist = work.omega, work.joint_mark, work.joint_list
+    jac, touched, cross = work.jac, work.touched, work.cross
+    for n in range(work.n_rows[0]):
+        i = row_vertex[n]
+        g0, g1, g2 = row_g[n, 0], row_g[n, 1], row_g[n, 2]
+        r, weight = row_rw[n, 0], row_rw[n, 1]
+        x, y, z = verts[i, 0], verts[i, 1], verts[i, 2]
+        o[0], o[1], o[2] = y * g2 - z * g1, z * g0 - x * g2, x * g1 - y * g0
+        o[3], o[4], o[5] = g0, g1, g2
+        top = top_of[i]
+        for a in range(6):
+            wa = weight * o[a]
+            block_b[top, a] += wa * r
+            for c in range(6):
+                blocks[top, a, c] += wa * o[c]
+        if not rigid[i]:
+            work.stamp[0] += 1
+            _partial_rows(rest, w_idx, w_val, parents, mats, dof_start, dofs, tw, omega, mark,
+                          plist, jac, touched, o, cross, work.stamp[0], i, top, g0, g1, g2, r,
+                          weight, h, b)
 
 
 @nb.njit(cache=True, inline="always")
-def _partial_rows(rig, surface, work, i, top, g0, g1, g2, r, weight, h, b):
-    """The entries of a blended vertex's DOFs below its top joint (see add_row)."""
-    work.stamp[0] += 1
-    stamp = work.stamp[0]
-    omega, mark, plist = work.omega, work.joint_mark, work.joint_list
-    verts, mats = rig.verts, work.mats
-    x, y, z = verts[i, 0], verts[i, 1], verts[i, 2]
+def _partial_rows(rest, w_idx, w_val, parents, mats, dof_start, dofs, tw, omega, mark, plist,
+                  jac, touched, o, cross, stamp, i, top, g0, g1, g2, r, weight, h, b):
+    """The entries of a blended vertex's DOFs below its top joint (see
+    rows_into_equations); ``stamp`` marks the joints this row has met."""
+    x, y, z = rest[i, 0], rest[i, 1], rest[i, 2]
     n_joints = 0
-    for k in range(rig.w_idx.shape[1]):
-        w = rig.w_val[i, k]
-        m = rig.w_idx[i, k]
+    for k in range(w_idx.shape[1]):
+        w = w_val[i, k]
+        m = w_idx[i, k]
         if w == 0.0 or m == top:
             continue
         ux = mats[m, 0, 0] * x + mats[m, 0, 1] * y + mats[m, 0, 2] * z + mats[m, 0, 3]
@@ -238,18 +258,16 @@ def _partial_rows(rig, surface, work, i, top, g0, g1, g2, r, weight, h, b):
             omega[a, 3] += w * g0
             omega[a, 4] += w * g1
             omega[a, 5] += w * g2
-            a = rig.parents[a]
-    jac, touched, tw = work.jac, work.touched, work.twist
+            a = parents[a]
     n = 0
     for p in range(n_joints):
         a = plist[p]
-        for s in range(surface.dof_start[a], surface.dof_start[a + 1]):
-            c = surface.dofs[s]
+        for s in range(dof_start[a], dof_start[a + 1]):
+            c = dofs[s]
             jac[c] = (tw[c, 0] * omega[a, 0] + tw[c, 1] * omega[a, 1] + tw[c, 2] * omega[a, 2]
                       + tw[c, 3] * omega[a, 3] + tw[c, 4] * omega[a, 4] + tw[c, 5] * omega[a, 5])
             touched[n] = c
             n += 1
-    o, cross = work.omega_row, work.cross
     for p in range(n):
         k = touched[p]
         wk = weight * jac[k]
@@ -342,11 +360,12 @@ def build(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, pa
     work.n_rows[0] = 0
     splat_visibility(surface.subset, work.verts, work.normals, image.fx, image.fy, image.cx,
                      image.cy, terms.visible_tol, work.zbuf, work.zid, work.facing, work.visible)
-    _model_terms(rig, surface, image, terms, work, h, b, energies, rows)
-    _data_term(rig, surface, image, terms, work, h, b, energies, rows)
+    _model_terms(surface, image, terms, work, energies, rows)
+    _data_term(image, terms, work, energies, rows)
     if orient.joints.shape[0] > 0 and terms.orient > 0.0:
         energies[E_ORIENT] = _orient_term(rig, orient, terms, work, h, b)
     if rows:
+        rows_into_equations(rig, surface, work, h, b)
         _spread_blocks(rig, surface, work, h, b)
     _prior_terms(params, prior, has_prior, lo, hi, wrap, terms, h, b, energies)
     _symmetrise(h)
@@ -354,7 +373,7 @@ def build(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, pa
 
 
 @nb.njit(cache=True)
-def _model_terms(rig, surface, image, terms, work, h, b, energies, rows):
+def _model_terms(surface, image, terms, work, energies, rows):
     """Model -> data: each visible vertex of the subset against the observed surface
     at its pixel (point-to-plane, gated in depth), or, where the camera measured
     the background behind it, towards the nearest person pixel's ray
@@ -363,6 +382,7 @@ def _model_terms(rig, surface, image, terms, work, h, b, energies, rows):
     hh, ww = image.mask.shape
     verts, visible, subset = work.verts, work.visible, surface.subset
     mask, points, normals, depth = image.mask, image.points, image.normals, image.depth
+    log = work.row_vertex, work.row_g, work.row_rw, work.n_rows
     n_vis = 0
     for s in range(subset.shape[0]):
         n_vis += visible[subset[s]]
@@ -391,7 +411,7 @@ def _model_terms(rig, surface, image, terms, work, h, b, energies, rows):
             rho, rw = _rho(r * r / terms.sigma_model ** 2)
             e_model += rho
             if rows:
-                add_row(rig, surface, work, i, g0, g1, g2, r, w_model * rw, h, b)
+                add_row(*log, i, g0, g1, g2, r, w_model * rw)
             continue
         if not inside:
             continue
@@ -416,14 +436,14 @@ def _model_terms(rig, surface, image, terms, work, h, b, energies, rows):
         rho, rw = _rho((ru * ru + rv * rv) / terms.sigma_sil ** 2)
         e_sil += rho
         if rows:
-            add_row(rig, surface, work, i, 1.0, 0.0, gu, ru, w_sil * rw, h, b)
-            add_row(rig, surface, work, i, 0.0, 1.0, gv, rv, w_sil * rw, h, b)
+            add_row(*log, i, 1.0, 0.0, gu, ru, w_sil * rw)
+            add_row(*log, i, 0.0, 1.0, gv, rv, w_sil * rw)
     energies[E_MODEL] = terms.model * e_model / n_vis
     energies[E_SIL] = terms.silhouette * e_sil / n_vis
 
 
 @nb.njit(cache=True)
-def _data_term(rig, surface, image, terms, work, h, b, energies, rows):
+def _data_term(image, terms, work, energies, rows):
     """Data -> model: each sample to the nearest seen vertex among the front-most
     splats around its pixel (a projective search, no spatial index), point-to-plane
     on the model's normal there, gated by the distance."""
@@ -437,6 +457,7 @@ def _data_term(rig, surface, image, terms, work, h, b, energies, rows):
     gate2 = terms.gate_data ** 2
     samples, normals = image.samples, work.normals
     acc_w, acc_r, merged = work.acc_w, work.acc_r, work.merged
+    log = work.row_vertex, work.row_g, work.row_rw, work.n_rows
     n_merged = 0
     q = np.empty(3)
     for s in range(n_samples):
@@ -464,8 +485,8 @@ def _data_term(rig, surface, image, terms, work, h, b, energies, rows):
         acc_r[i] += weight * rw * r
     for k in range(n_merged):
         i = merged[k]
-        add_row(rig, surface, work, i, normals[i, 0], normals[i, 1], normals[i, 2],
-                acc_r[i] / acc_w[i], acc_w[i], h, b)
+        add_row(*log, i, normals[i, 0], normals[i, 1], normals[i, 2], acc_r[i] / acc_w[i],
+                acc_w[i])
         acc_w[i] = 0.0
         acc_r[i] = 0.0
     energies[E_DATA] = terms.data * e / n_samples

@@ -151,11 +151,12 @@ def _common_ancestor(parents, depth, a: int, b: int) -> int:
     return int(a)
 
 
-def new_work(model: PoseModel, intr: Intrinsics, params: DenseParams) -> kernel.Work:
+def new_work(model: PoseModel, surface: kernel.Surface, intr: Intrinsics,
+             params: DenseParams) -> kernel.Work:
     rig = model.rig
     nj, nv, p = len(rig.parents), len(rig.verts), N_PARAMS
     zh, zw = -(-intr.height // params.zbuf_scale), -(-intr.width // params.zbuf_scale)
-    n_log = 2 * nv + 4 * params.n_samples
+    n_log = 3 * len(surface.subset)
     return kernel.Work(
         pos=np.empty((nj, 3)), rot=np.empty((nj, 4)), axes=np.empty((p, 3)),
         mats=np.empty((nj, 3, 4)), verts=np.empty((nv, 3)), normals=np.empty((nv, 3)),
@@ -240,7 +241,7 @@ class DenseSolver:
         self.surface = surface_of(model, params.subset_cell)
         self.terms = kernel.Terms(*(float(v) for v in astuple(params.weights)),
                                   float(params.data_window))
-        self.work = new_work(model, intr, params)
+        self.work = new_work(model, self.surface, intr, params)
         self._lo = np.ascontiguousarray(LIMITS[:, 0])
         self._hi = np.ascontiguousarray(LIMITS[:, 1])
         self._wrap = np.isfinite(self._lo) & (self._hi - self._lo >= 2 * np.pi - 1e-9)
