@@ -11,7 +11,7 @@ from scipy import ndimage
 
 from common import config, quat
 from common.kernels import dense as kernel
-from common.kernels.depth_image import depth_normals, feature_transform
+from common.kernels.depth_image import depth_normal, feature_transform
 from common.render import new_result, render_into
 from common.sensors import IMU_NAMES, virtual_sensors
 from common.body import BodyModel
@@ -75,8 +75,13 @@ def test_feature_transform_of_an_empty_and_a_full_mask():
     assert (near_v == v).all() and (near_u == u).all()
 
 
-def pixels_of(mask):
-    return np.flatnonzero(mask.reshape(-1)).astype(np.int32)
+def normals_of(z, mask, intr, step, jump):
+    """depth_normal at every pixel of ``mask``."""
+    out = np.zeros(mask.shape + (3,))
+    for v, u in zip(*np.nonzero(mask)):
+        out[v, u] = depth_normal(z, mask, float(intr.fx), float(intr.fy), float(intr.cx),
+                                 float(intr.cy), int(v), int(u), step, jump)
+    return out
 
 
 def normals_reference(points, mask, step, jump):
@@ -106,17 +111,16 @@ def normals_reference(points, mask, step, jump):
 
 def test_depth_normals_match_the_reference_and_a_plane():
     rig, pose, truth = posed_truth("cmu_daz/13/13_18.bvh.gz")
-    image, mask, _ = rendered(rig, pose, truth)
-    got = np.zeros_like(image)
-    depth_normals(image, mask, pixels_of(mask), 2, 0.05, got)
-    np.testing.assert_allclose(got, normals_reference(image, mask, 2, 0.05), atol=1e-12)
+    image, mask, depth = rendered(rig, pose, truth)
+    np.testing.assert_allclose(normals_of(depth, mask, rig.intr, 2, 0.05),
+                               normals_reference(image, mask, 2, 0.05), atol=1e-9)
     # A plane tilted 30° about the vertical: every normal is the plane's.
     intr = rig.intr
     n = np.array([np.sin(np.radians(30)), 0.0, -np.cos(np.radians(30))])
     rays = intr.back_project(np.ones((intr.height, intr.width)))
     plane = rays * ((2.5 * n[2]) / (rays @ n))[..., None]   # through (0, 0, 2.5 m)
     full = np.ones(plane.shape[:2], bool)
-    depth_normals(plane, full, pixels_of(full), 2, 0.05, got)
+    got = normals_of(np.ascontiguousarray(plane[..., 2]), full, intr, 2, 0.05)
     np.testing.assert_allclose(got.reshape(-1, 3), np.broadcast_to(n, (plane[..., 0].size, 3)),
                                atol=1e-9)
 

@@ -29,17 +29,21 @@ from collections import namedtuple
 import numba as nb
 import numpy as np
 
+from common.kernels.depth_image import depth_normal
 from common.kernels.descent import limit_value
 from common.kernels.posing import pose_matrices, skin_vertex
 from common.kernels.qmath import qrot
 
-# One depth frame: mask bool[H,W], points/normals f8[H,W,3] (the person's pixels),
-# near_v/near_u int32[H,W] (nearest person pixel, inside box int64[4] = v0 v1 u0 u1
-# only), samples f8[S,3] (the data
-# points pulled onto the model), depth uint16[H,W] the frame (0 = no measurement)
-# with scale (m per unit), fx fy cx cy the intrinsics.
-Image = namedtuple("Image", "mask points normals near_v near_u box samples depth scale "
-                            "fx fy cx cy")
+# One depth frame: mask bool[H,W] the person (with what touches it); z f8[H,W]
+# its depth in metres (0 = no measurement); normals f8[H,W,3] the surface
+# normals, computed at a pixel when first read (normal_seen int64[H,W] holds
+# the frame stamp each was computed for; frame this frame's; normal_step,
+# normal_jump their neighbourhood, common.kernels.depth_image.depth_normal);
+# near_v/near_u int32[H,W] the nearest person pixel, inside box int64[4] =
+# v0 v1 u0 u1 only; samples f8[S,3] the data points pulled onto the model;
+# fx fy cx cy the intrinsics.
+Image = namedtuple("Image", "mask z normals normal_seen frame near_v near_u box samples "
+                            "fx fy cx cy normal_step normal_jump")
 
 # Term weights and scales (floats; common.tracker.dense.DenseWeights documents each).
 Terms = namedtuple("Terms", "model sigma_model gate_model silhouette sigma_sil data sigma_data "
@@ -381,7 +385,9 @@ def _model_terms(surface, image, terms, work, energies, rows):
     evidence either way."""
     hh, ww = image.mask.shape
     verts, visible, subset = work.verts, work.visible, surface.subset
-    mask, points, normals, depth = image.mask, image.points, image.normals, image.depth
+    mask, zimg, normals, seen = image.mask, image.z, image.normals, image.normal_seen
+    frame, step, jump = image.frame, image.normal_step, image.normal_jump
+    box, near_v, near_u = image.box, image.near_v, image.near_u
     log = work.row_vertex, work.row_g, work.row_rw, work.n_rows
     n_vis = 0
     for s in range(subset.shape[0]):
@@ -402,10 +408,15 @@ def _model_terms(surface, image, terms, work, energies, rows):
         v = int(math.floor(cy - fy * y / z + 0.5))
         inside = 0 <= u < ww and 0 <= v < hh
         if inside and mask[v, u]:
-            px, py, pz = points[v, u, 0], points[v, u, 1], points[v, u, 2]
+            pz = zimg[v, u]
             if abs(z - pz) > terms.gate_model:
                 e_model += 1.0   # an occluder, or a part the data do not show here
                 continue
+            px, py = -(u - cx) / fx * pz, -(v - cy) / fy * pz
+            if seen[v, u] != frame:
+                normals[v, u, 0], normals[v, u, 1], normals[v, u, 2] = depth_normal(
+                    zimg, mask, fx, fy, cx, cy, v, u, step, jump)
+                seen[v, u] = frame
             g0, g1, g2 = normals[v, u, 0], normals[v, u, 1], normals[v, u, 2]
             r = g0 * (x - px) + g1 * (y - py) + g2 * (z - pz)
             rho, rw = _rho(r * r / terms.sigma_model ** 2)
@@ -415,15 +426,15 @@ def _model_terms(surface, image, terms, work, energies, rows):
             continue
         if not inside:
             continue
-        measured = depth[v, u] * image.scale
+        measured = zimg[v, u]
         if measured == 0.0 or measured < z - terms.gate_model:
             continue   # no measurement (shadow, dropout) or something nearer: no evidence
-        if image.box[1] <= image.box[0]:
+        if box[1] <= box[0]:
             continue
-        bv = min(max(v, image.box[0]), image.box[1] - 1)
-        bu = min(max(u, image.box[2]), image.box[3] - 1)
-        nv = image.near_v[bv, bu]
-        nu = image.near_u[bv, bu]
+        bv = min(max(v, box[0]), box[1] - 1)
+        bu = min(max(u, box[2]), box[3] - 1)
+        nv = near_v[bv, bu]
+        nu = near_u[bv, bu]
         if nv < 0:
             e_sil += 1.0
             continue

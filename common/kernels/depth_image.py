@@ -1,5 +1,5 @@
-"""Per-frame images the dense generative stage reads: surface normals and the
-nearest person pixel of every pixel (numba).
+"""What the dense generative stage reads of a depth image: the surface normal
+at a pixel and the nearest person pixel of every pixel (numba).
 
 References: numpy central differences (normals) and
 ``scipy.ndimage.distance_transform_edt`` (feature transform), in
@@ -12,63 +12,62 @@ import numpy as np
 
 
 @nb.njit(cache=True)
-def depth_normals(points, mask, pixels, step, max_jump, out):
-    """Unit surface normals of the person's points, facing the camera.
+def depth_normal(z, mask, fx, fy, cx, cy, v, u, step, max_jump):
+    """Unit surface normal (x, y, z) of the person's pixel (v, u), facing the camera.
 
-    points f8[H,W,3] camera-space points (any value outside ``mask``);
-    mask bool[H,W] and its pixels int32[N] (flat indices).  Tangents are
-    differences to the neighbours ``step`` pixels away on both sides (one
-    side where the other is off the person or more than ``max_jump`` metres
-    away in depth: an occlusion edge, not the surface); a pixel with no
-    tangent along a row or a column gets the direction towards the camera.
-    Writes out f8[H,W,3] at ``pixels`` only.
+    z f8[H,W] the depth in metres (0 = no measurement), mask bool[H,W] the
+    person, fx fy cx cy the intrinsics (a pixel at depth d is
+    d·(-(u-cx)/fx, -(v-cy)/fy, 1)).  Tangents are differences to the
+    neighbours ``step`` pixels away on both sides (one side where the other
+    is off the person or more than ``max_jump`` metres away in depth: an
+    occlusion edge, not the surface); a pixel with no tangent along a row or
+    a column gets the direction towards the camera.  Its cost is constant,
+    so a caller asks only for the pixels it reads.
     """
-    w = mask.shape[1]
-    tu = np.empty(3)
-    tv = np.empty(3)
-    for k in range(pixels.shape[0]):
-        v = pixels[k] // w
-        u = pixels[k] - v * w
-        ok_u = _tangent(points, mask, v, u, 0, step, max_jump, tu)
-        ok_v = _tangent(points, mask, v, u, 1, step, max_jump, tv)
-        px, py, pz = points[v, u, 0], points[v, u, 1], points[v, u, 2]
-        nx = ny = nz = 0.0
-        if ok_u and ok_v:
-            nx = tu[1] * tv[2] - tu[2] * tv[1]
-            ny = tu[2] * tv[0] - tu[0] * tv[2]
-            nz = tu[0] * tv[1] - tu[1] * tv[0]
+    d = z[v, u]
+    px, py, pz = _point(d, v, u, fx, fy, cx, cy)
+    ok_u, ax, ay, az = _tangent(z, mask, fx, fy, cx, cy, v, u, 0, step, max_jump)
+    ok_v, bx, by, bz = _tangent(z, mask, fx, fy, cx, cy, v, u, 1, step, max_jump)
+    nx = ny = nz = 0.0
+    if ok_u and ok_v:
+        nx = ay * bz - az * by
+        ny = az * bx - ax * bz
+        nz = ax * by - ay * bx
+    norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+    if norm == 0.0:
+        nx, ny, nz = -px, -py, -pz
         norm = math.sqrt(nx * nx + ny * ny + nz * nz)
-        if norm == 0.0:
-            nx, ny, nz = -px, -py, -pz
-            norm = math.sqrt(nx * nx + ny * ny + nz * nz)
-        if nx * px + ny * py + nz * pz > 0.0:
-            norm = -norm
-        out[v, u, 0] = nx / norm
-        out[v, u, 1] = ny / norm
-        out[v, u, 2] = nz / norm
+    if nx * px + ny * py + nz * pz > 0.0:
+        norm = -norm
+    return nx / norm, ny / norm, nz / norm
 
 
 @nb.njit(cache=True, inline="always")
-def _on(points, mask, v, u, z, max_jump):
+def _point(d, v, u, fx, fy, cx, cy):
+    return -(u - cx) / fx * d, -(v - cy) / fy * d, d
+
+
+@nb.njit(cache=True, inline="always")
+def _on(z, mask, v, u, d, max_jump):
     h, w = mask.shape
-    return 0 <= v < h and 0 <= u < w and mask[v, u] and abs(points[v, u, 2] - z) <= max_jump
+    return 0 <= v < h and 0 <= u < w and mask[v, u] and abs(z[v, u] - d) <= max_jump
 
 
 @nb.njit(cache=True, inline="always")
-def _tangent(points, mask, v, u, axis, step, max_jump, out):
-    """Difference of the neighbours along ``axis`` (0: row, 1: column); False if none."""
-    z = points[v, u, 2]
+def _tangent(z, mask, fx, fy, cx, cy, v, u, axis, step, max_jump):
+    """(ok, difference of the neighbours along ``axis``: 0 row, 1 column)."""
+    d = z[v, u]
     du = step if axis == 0 else 0
     dv = step if axis == 1 else 0
-    a_ok = _on(points, mask, v + dv, u + du, z, max_jump)
-    b_ok = _on(points, mask, v - dv, u - du, z, max_jump)
+    a_ok = _on(z, mask, v + dv, u + du, d, max_jump)
+    b_ok = _on(z, mask, v - dv, u - du, d, max_jump)
     if not (a_ok or b_ok):
-        return False
+        return False, 0.0, 0.0, 0.0
     va, ua = (v + dv, u + du) if a_ok else (v, u)
     vb, ub = (v - dv, u - du) if b_ok else (v, u)
-    for k in range(3):
-        out[k] = points[va, ua, k] - points[vb, ub, k]
-    return True
+    ax, ay, az = _point(z[va, ua], va, ua, fx, fy, cx, cy)
+    bx, by, bz = _point(z[vb, ub], vb, ub, fx, fy, cx, cy)
+    return True, ax - bx, ay - by, az - bz
 
 
 @nb.njit(cache=True)

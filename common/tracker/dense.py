@@ -32,7 +32,7 @@ import numpy as np
 
 from common.camera import Intrinsics
 from common.kernels import dense as kernel
-from common.kernels.depth_image import depth_normals, feature_transform
+from common.kernels.depth_image import feature_transform
 from common.kernels.energy import Orient
 from common.skeleton import LIMITS, N_PARAMS
 from common.tracker.energy import (EnergyError, PoseModel, check_orient, check_params,
@@ -174,14 +174,18 @@ def new_work(model: PoseModel, surface: kernel.Surface, intr: Intrinsics,
 
 
 class DenseImage:
-    """What one depth frame offers the dense terms (built once per frame)."""
+    """What one depth frame offers the dense terms (built once per frame; valid until
+    the next).  Normals are computed only at the pixels the model reads, so
+    their cost does not grow with the person's size in the image."""
 
     def __init__(self, intr: Intrinsics, params: DenseParams = DenseParams()):
         h, w = intr.height, intr.width
         self.intr = intr
         self.params = params
-        self._points = np.zeros((h, w, 3))
+        self._z = np.zeros((h, w))
         self._normals = np.zeros((h, w, 3))
+        self._seen = np.zeros((h, w), np.int64)
+        self._frame = 0
         self._near_v = np.empty((h, w), np.int32)
         self._near_u = np.empty((h, w), np.int32)
         n = max(h, w)
@@ -197,16 +201,14 @@ class DenseImage:
         if mask.shape != (intr.height, intr.width) or mask.dtype != np.bool_:
             raise EnergyError(f"mask must be bool {(intr.height, intr.width)}, "
                               f"got {mask.dtype} {mask.shape}")
-        flat = self._points.reshape(-1, 3)
-        flat[pixels] = points
-        pixels = np.ascontiguousarray(pixels, dtype=np.int32)
-        depth_normals(self._points, mask, pixels, p.normal_step, p.normal_jump, self._normals)
+        np.multiply(depth, float(scale), out=self._z)
+        self._frame += 1
         box = self._box(pixels)
         feature_transform(mask, box, self._near_v, self._near_u, *self._scratch)
-        return kernel.Image(mask, self._points, self._normals, self._near_v, self._near_u, box,
-                            _samples(points, pixels, intr.width, p.n_samples),
-                            np.ascontiguousarray(depth, dtype=np.uint16), float(scale),
-                            float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy))
+        return kernel.Image(mask, self._z, self._normals, self._seen, self._frame, self._near_v,
+                            self._near_u, box, _samples(points, pixels, intr.width, p.n_samples),
+                            float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy),
+                            int(p.normal_step), float(p.normal_jump))
 
     def _box(self, pixels: np.ndarray) -> np.ndarray:
         """The person's bounding box widened by ``silhouette_margin`` px, in the image:
