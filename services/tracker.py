@@ -191,7 +191,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"tracker name: pose/calibrate/info/alive key (default: {DEFAULT_ID})")
     p.add_argument("--variant", choices=VARIANTS, default=DEFAULT_VARIANT,
                    help=f"tracker variant (default: {DEFAULT_VARIANT}; dense is the most "
-                        "accurate, below the 120 frames/s budget; docs/benchmark.md)")
+                        "accurate, at 80-125 frames/s against the 120 frames/s budget; "
+                        "hdb is the paper's method; docs/benchmark.md)")
     g = p.add_argument_group("actor (the person's skeleton; default: the skeleton of the "
                              "demo's synthetic clip, what the synthetic gateways render)")
     x = g.add_mutually_exclusive_group()

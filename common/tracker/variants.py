@@ -60,8 +60,9 @@ _ALL = (
 VARIANTS: dict[str, Variant] = {v.name: v for v in _ALL}
 NAMES: tuple[str, ...] = tuple(VARIANTS)
 # The default of eval, tracker and demo: the most accurate variant that holds the budgets
-# of DESIGN §9 (dense is more accurate but runs below 120 frames/s; docs/benchmark.md).
-DEFAULT_VARIANT = "hdb"
+# of DESIGN §9 (dense is more accurate but not at 120 frames/s on every run, hdb is the
+# paper's method and less accurate; docs/benchmark.md).
+DEFAULT_VARIANT = "hdbi"
 
 
 def variant(name: str) -> Variant:
