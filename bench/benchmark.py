@@ -63,15 +63,15 @@ def fusepose(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "services.cli", *args], check=True)
 
 
-def make_recordings(out: Path, data: str | None, depth_noise: float = 1.0) -> list[Path]:
+def make_recordings(out: Path, data: str | None, synth_options: tuple[str, ...] = ()) -> list[Path]:
+    """The ten sequences' recordings in OUT/recordings, synthesised once (with
+    ``synth_options``, e.g. ("--imu-drift", "30"), when given)."""
     recs = []
     for name, clip, start, seconds, _ in SEQUENCES:
         rec = out / "recordings" / f"{name}.rec"
         if not rec.exists():
             rec.parent.mkdir(parents=True, exist_ok=True)
-            extra = ["--data", data] if data else []
-            if depth_noise != 1.0:
-                extra += ["--depth-noise", str(depth_noise)]
+            extra = (["--data", data] if data else []) + list(synth_options)
             fusepose("synth", clip, "-o", str(rec), "--seed", str(SEED), "--start",
                      str(max(start, 1 / 120)), "--seconds", str(seconds), *extra)
         recs.append(rec)
@@ -120,16 +120,25 @@ def main() -> None:
     ap.add_argument("--protocol", choices=("holdout", "paper"), default="holdout",
                     help="which database the variants track with (module doc)")
     ap.add_argument("--groups", action="store_true", help="print the turned shares and stop")
-    ap.add_argument("--depth-noise", type=float, default=1.0, metavar="FACTOR",
+    ap.add_argument("--depth-noise", type=float, metavar="FACTOR",
                     help="synthesise with the depth noise scaled (give its own --out)")
+    ap.add_argument("--imu-drift", type=float, metavar="DEG_PER_MIN",
+                    help="synthesise with this IMU heading drift (give its own --out)")
+    ap.add_argument("--imu-mount", type=float, metavar="DEG",
+                    help="synthesise with the IMUs mounted up to DEG off (give its own --out)")
+    ap.add_argument("--eval-option", action="append", default=[], metavar="OPT",
+                    help="passed on to fusepose eval (repeatable), e.g. --eval-option=--no-drift")
     args = ap.parse_args()
     out = Path(args.out)
-    recs = make_recordings(out, args.data, args.depth_noise)
+    synth = [(f"--{k.replace('_', '-')}", str(v)) for k, v in
+             (("depth_noise", args.depth_noise), ("imu_drift", args.imu_drift),
+              ("imu_mount", args.imu_mount)) if v is not None]
+    recs = make_recordings(out, args.data, tuple(x for pair in synth for x in pair))
     if args.groups:
         for rec in recs:
             print(f"{rec.stem:<14} {turned_share(rec):.2f} of frames > {TURNED_DEG:.0f}° off frontal")
         return
-    extra = ["--data", args.data] if args.data else []
+    extra = (["--data", args.data] if args.data else []) + args.eval_option
     if args.protocol == "paper":
         extra += ["--db", str(paper_database(out, args.data))]
         out = out / "paper"

@@ -46,6 +46,13 @@ def _build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--depth-noise", type=float, default=1.0, metavar="FACTOR",
                    help="scale the depth sensor's disparity noise (default: 1, the Kinect v1 "
                         "model's; 2 doubles it)")
+    p.add_argument("--imu-drift", type=float, default=None, metavar="DEG_PER_MIN",
+                   help="the IMUs' heading drift: each sensor's rate drawn from a normal of this "
+                        "standard deviation (default: 2, the IMU model's)")
+    p.add_argument("--imu-mount", type=float, default=None, metavar="DEG",
+                   help="each IMU strapped on rotated from its nominal mount by up to DEG "
+                        "degrees about a random axis (default: 5, the IMU model's; the drawn "
+                        "rotations go into the meta, which the tracker never reads)")
     _add_data(p)
 
     p = sub.add_parser("info", help="streams, rates, duration and gaps of a recording")

@@ -22,6 +22,7 @@ from common.skeleton import EVAL_JOINTS, Skeleton
 from common.tracker.database import DatabaseError, PoseDatabase
 from common.tracker.factory import TrackerBuildError, TrackerFactory, tracker_factory
 from common.tracker.metrics import IN_VIEW_MIN, SequenceErrors, joint_errors
+from common.tracker.pipeline import TrackerSettings
 from common.tracker.session import TrackingSession
 from common.tracker.variants import DEFAULT_VARIANT, NAMES as VARIANTS
 from common.wire import schema
@@ -46,6 +47,9 @@ def add_parser(sub) -> None:
                    choices=IMU_NAMES, help="track as if this IMU were silent for the whole "
                                            "recording (its readings reported failed, as the "
                                            "gateway's --drop-sensor does); repeatable")
+    p.add_argument("--no-drift-correction", action="store_true",
+                   help="keep the IMUs' headings as t0 aligned them (an ablation: by default "
+                        "the tracker corrects each sensor's heading drift from the depth fit)")
     p.add_argument("--data", help="data folder (default: $FUSEPOSE_DATA or ../shared/data)")
 
 
@@ -84,13 +88,14 @@ def silenced(bundle: schema.ImuBundle, drop: frozenset[str]) -> schema.ImuBundle
 
 
 def track_recording(path: Path, db: PoseDatabase, variant: str, data: Path,
-                    poses_out: Path | None = None, drop: frozenset[str] = frozenset()) -> dict:
+                    poses_out: Path | None = None, drop: frozenset[str] = frozenset(),
+                    settings: TrackerSettings = TrackerSettings()) -> dict:
     reader = RecordingReader(path)
     if "actor" not in reader.meta:
         raise RecordingError(f"{path}: its meta has no actor skeleton (DESIGN §6), "
                              "so there is nothing to fit the body model to")
     actor = Skeleton.from_meta(reader.meta["actor"])
-    make = tracker_factory(actor, db, variant, data)
+    make = tracker_factory(actor, db, variant, data, settings)
     warm_up(reader, make)
     counters = schema.RejectCounter()
     session = None
@@ -191,12 +196,14 @@ def main(args: argparse.Namespace) -> int:
     except DatabaseError as exc:
         print(f"fusepose eval: {exc}", file=sys.stderr)
         return 2
+    settings = TrackerSettings(drift=None) if args.no_drift_correction else TrackerSettings()
     results = []
     many = len(args.recordings) > 1
     for rec in map(Path, args.recordings):
         out = _poses_path(args.poses_out, rec, many) if args.poses_out else None
         try:
-            r = track_recording(rec, db, args.variant, data, out, frozenset(args.drop_sensor))
+            r = track_recording(rec, db, args.variant, data, out, frozenset(args.drop_sensor),
+                                settings)
         except RecordingError as exc:  # its message names the file already
             print(f"fusepose eval: {exc}", file=sys.stderr)
             return 2

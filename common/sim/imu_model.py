@@ -48,7 +48,8 @@ class ImuParams(MetaParams):
     rate_hz: float = 100.0              # Xsens MTx default output rate
     clock_ppm: float = 50.0             # largest sensor clock rate error
     heading_offset: float | None = None  # rad, ψ0; None: uniform random in [-π, π)
-    mount_error_deg: float = 5.0        # largest mounting error angle
+    mount_error_deg: float = 5.0        # largest mounting error angle (a sensor strapped on
+                                        #   at any angle: up to 180)
     drift_deg_per_min: float = 2.0      # std of the per-sensor linear heading drift
     walk_deg_per_sqrt_s: float = 0.05   # heading random walk
     jitter_deg: float = 0.7             # rms angle of white orientation noise
@@ -62,8 +63,8 @@ class ImuParams(MetaParams):
                 f"{name}.clock_ppm must be in [0, 10000], got {self.clock_ppm!r}")
         require(self.heading_offset is None or is_number(self.heading_offset),
                 f"{name}.heading_offset must be a number (rad) or None, got {self.heading_offset!r}")
-        require(is_number(self.mount_error_deg) and 0.0 <= self.mount_error_deg <= 45.0,
-                f"{name}.mount_error_deg must be in [0, 45], got {self.mount_error_deg!r}")
+        require(is_number(self.mount_error_deg) and 0.0 <= self.mount_error_deg <= 180.0,
+                f"{name}.mount_error_deg must be in [0, 180], got {self.mount_error_deg!r}")
         for key in ("drift_deg_per_min", "walk_deg_per_sqrt_s"):
             value = getattr(self, key)
             require(is_number(value) and value >= 0.0, f"{name}.{key} must be >= 0, got {value!r}")

@@ -16,6 +16,7 @@ from common.motion import MotionError, load_motion
 from common.preview import save_depth_preview
 from common.progress import Progress
 from common.sim.depth_model import KinectParams
+from common.sim.imu_model import ImuParams
 from common.sim.rig import DEPTH_TRANSPORT_S, IMU_TRANSPORT_S, RigSettings, SyntheticRig
 from common.wire import schema
 from common.wire.recording import RecordingWriter
@@ -63,7 +64,8 @@ def _bvh_label(path: Path, data: Path) -> str:
 def synthesize(bvh: Path, output: Path, *, data: Path, seed: int = 0,
                start: float | None = None, seconds: float | None = None,
                fps: float = 30.0, preview: Path | None = None, shape: BodyShape = AVERAGE,
-               depth_noise: float = 1.0, show_progress: bool | None = None) -> SynthReport:
+               depth_noise: float = 1.0, imu: ImuParams | None = None,
+               show_progress: bool | None = None) -> SynthReport:
     try:
         motion = load_motion(bvh)
     except (BvhError, MotionError) as exc:
@@ -80,7 +82,7 @@ def synthesize(bvh: Path, output: Path, *, data: Path, seed: int = 0,
     kinect = KinectParams(disparity_sigma=KinectParams().disparity_sigma * depth_noise)
     rig = SyntheticRig(motion, BodyModel.load("render", data=data, shape=shape), seed=seed,
                        bvh_start=start, bvh_end=end, t0=math.floor(time.time()),
-                       settings=RigSettings(fps=fps), kinect=kinect)
+                       settings=RigSettings(fps=fps), kinect=kinect, imu=imu)
     meta = {"bvh": _bvh_label(bvh, data), **rig.meta(), "frames": frames,
             "source": "fusepose synth"}
     depth_key = f"fusepose/depth/{rig.settings.depth_sensor}"

@@ -34,6 +34,7 @@ from common.skeleton import N_PARAMS
 from common.tracker import lookup
 from common.tracker.database import ActorDatabase
 from common.tracker.dense import DenseImage, DenseParams, DenseSolver
+from common.tracker.drift import SENSOR_PARTS, DriftParams, HeadingCorrection
 from common.tracker.energy import Observation, observe, orientation_targets
 from common.tracker.features import SENSOR_ROWS, heading_of
 from common.tracker.fusion import FusionResult, fuse, fuse_dense
@@ -71,6 +72,8 @@ class TrackerSettings:
     orient_whole: tuple[str, ...] = ("lleg", "rleg", "head")
     solver: SolverParams = field(default_factory=SolverParams)
     dense: DenseParams = field(default_factory=DenseParams)   # the dense variant's stage 6
+    # IMU heading drift corrected from the depth fit after t0 (None: off).
+    drift: DriftParams | None = field(default_factory=DriftParams)
 
 
 @dataclass(frozen=True)
@@ -134,6 +137,8 @@ class Tracker:
             self.dense_image = DenseImage(intr, settings.dense)
         self.segmenter = Segmenter(intr)
         self.orientation = RootOrientation()
+        self.drift = HeadingCorrection(settings.drift) if settings.drift is not None else None
+        self._drift_t: float | None = None   # the IMU time of the last drift update
         self.lookup = lookup_stage or lookup.LookupStage(
             adb, self.variant, settings.tau1, settings.tau2,
             optical_index.tree if optical_index is not None else None)
@@ -143,14 +148,19 @@ class Tracker:
         self._orient_weights = settings.orient_weight * np.array(
             [n in settings.orient_sensors for n in IMU_NAMES], dtype=np.float64)
         self._orient_whole = np.array([n in settings.orient_whole for n in IMU_NAMES])
+        # The root sets the Hips whole; the rest as the IMU term holds them.
+        self._drift_whole = self._orient_whole | (np.array(IMU_NAMES) == "root")
 
     @property
     def uses_imu(self) -> bool:
         return self.variant.imu
 
     def reset(self) -> None:
-        """Re-initialise (t0 again): forget the alignment and the last pose."""
+        """Re-initialise (t0 again): forget the alignment, the drift and the last pose."""
         self.orientation.reset()
+        if self.drift is not None:
+            self.drift.reset()
+        self._drift_t = None
         self.last = self.before = None
 
     # ------------------------------------------------------------------ per frame
@@ -163,6 +173,8 @@ class Tracker:
         clock = _Clock()
         var = self.variant
         full = var.imu and imu is not None and bool(imu.ok.all())
+        if self.drift is not None and imu is not None and self.orientation.calibrated:
+            imu = ImuSample(imu.t, self.drift.apply(imu.quat), imu.ok)
         sample, imu = imu, self._readings(imu)
         aligned = imu is not None and self.orientation.calibrated
         present = None if full else imu.ok if imu is not None else None
@@ -228,6 +240,8 @@ class Tracker:
         clock.lap("optimize")
         if var.imu and sample is not None and not self.orientation.calibrated:
             self._maybe_calibrate(front, final, sample)
+        elif aligned and fused is not None and self.drift is not None:
+            self._update_drift(imu, sample.ok, final, v.part_visibility)
         # "init" only until t0; after it, a frame without IMU readings is tracked on depth.
         state = "init" if var.imu and not self.orientation.calibrated else "tracking"
         vis = {} if var.fixed_correspondences else v.part_visibility
@@ -307,6 +321,20 @@ class Tracker:
         k = IMU_NAMES.index(sensor)
         self.orientation.offer(rot[IMU_BONE_INDEX[k]], imu.quat[k], self.segmenter.up(),
                                sensor, rot[0])
+
+    def _update_drift(self, imu: ImuSample, measured: np.ndarray, params: np.ndarray,
+                      part_visibility: dict) -> None:
+        """The fitted pose against the (corrected) readings: each sensor that measured
+        (``measured``: not a root reading implied by the last pose) and whose body
+        part the fit sees moves its heading offset (common.tracker.drift)."""
+        dt = 0.0 if self._drift_t is None else imu.t - self._drift_t
+        self._drift_t = imu.t
+        least = self.drift.params.min_visibility
+        seen = measured & np.array([part_visibility.get(SENSOR_PARTS[n], 0.0) >= least
+                                  for n in IMU_NAMES])
+        _, rot = self.model.joints(params)
+        self.drift.update(imu.quat, rot[IMU_BONE_INDEX], self.orientation.alignment, seen,
+                          self._drift_whole, dt)
 
     def _finish(self, params, state, kind, vis, energy, trace, clock) -> TrackResult:
         self.before, self.last = self.last, params
