@@ -127,7 +127,7 @@ def main() -> None:
     ap.add_argument("--imu-mount", type=float, metavar="DEG",
                     help="synthesise with the IMUs mounted up to DEG off (give its own --out)")
     ap.add_argument("--eval-option", action="append", default=[], metavar="OPT",
-                    help="passed on to fusepose eval (repeatable), e.g. --eval-option=--no-drift")
+                    help="passed on to fusepose eval (repeatable), e.g. --eval-option=--drift-correction")
     args = ap.parse_args()
     out = Path(args.out)
     synth = [(f"--{k.replace('_', '-')}", str(v)) for k, v in

@@ -22,6 +22,7 @@ from common.skeleton import EVAL_JOINTS, Skeleton
 from common.tracker.database import DatabaseError, PoseDatabase
 from common.tracker.factory import TrackerBuildError, TrackerFactory, tracker_factory
 from common.tracker.metrics import IN_VIEW_MIN, SequenceErrors, joint_errors
+from common.tracker.drift import DriftParams
 from common.tracker.pipeline import TrackerSettings
 from common.tracker.session import TrackingSession
 from common.tracker.variants import DEFAULT_VARIANT, NAMES as VARIANTS
@@ -47,9 +48,10 @@ def add_parser(sub) -> None:
                    choices=IMU_NAMES, help="track as if this IMU were silent for the whole "
                                            "recording (its readings reported failed, as the "
                                            "gateway's --drop-sensor does); repeatable")
-    p.add_argument("--no-drift-correction", action="store_true",
-                   help="keep the IMUs' headings as t0 aligned them (an ablation: by default "
-                        "the tracker corrects each sensor's heading drift from the depth fit)")
+    p.add_argument("--drift-correction", action="store_true",
+                   help="correct each forearm and lower-leg IMU's heading drift from the depth "
+                        "fit (for sensors that drift tens of degrees a minute; "
+                        "docs/tracker_stages.md)")
     p.add_argument("--data", help="data folder (default: $FUSEPOSE_DATA or ../shared/data)")
 
 
@@ -196,7 +198,7 @@ def main(args: argparse.Namespace) -> int:
     except DatabaseError as exc:
         print(f"fusepose eval: {exc}", file=sys.stderr)
         return 2
-    settings = TrackerSettings(drift=None) if args.no_drift_correction else TrackerSettings()
+    settings = TrackerSettings(drift=DriftParams() if args.drift_correction else None)
     results = []
     many = len(args.recordings) > 1
     for rec in map(Path, args.recordings):

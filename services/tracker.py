@@ -44,8 +44,10 @@ from common.net.service import Service, ServiceStopped
 from common.net.transport import Keys, TransportError, add_zenoh_args, check_name, config_from_args
 from common.skeleton import Skeleton
 from common.tracker.database import DatabaseError, PoseDatabase
+from common.tracker.drift import DriftParams
 from common.tracker.factory import TrackerBuildError, tracker_factory
 from common.tracker.live import LiveSettings, LiveSettingsError, LiveTracker
+from common.tracker.pipeline import TrackerSettings
 from common.tracker.variants import DEFAULT_VARIANT, NAMES as VARIANTS
 from common.tracker.warm_up import warm_up
 from common.wire import schema
@@ -210,6 +212,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--trust-clocks", action="store_true",
                    help="pair IMU and depth on the senders' stamps as they are, not on "
                         "clock-offset-corrected ones (all hosts on NTP/PTP)")
+    p.add_argument("--drift-correction", action="store_true",
+                   help="correct each forearm and lower-leg IMU's heading drift from the depth "
+                        "fit (for sensors that drift tens of degrees a minute; its offsets in "
+                        "the info's imu_heading_offsets_deg)")
     p.add_argument("--data", help="data folder (default: $FUSEPOSE_DATA or ../shared/data)")
     add_zenoh_args(p)
     return p
@@ -233,7 +239,8 @@ def _setup(args: argparse.Namespace):
     db = steps.run("database", "pose database", lambda: load_database(args.db, data))
     try:
         make = steps.run("actor", "body model and database fitted to the actor",
-                         lambda: tracker_factory(actor, db, args.variant, data))
+                         lambda: tracker_factory(actor, db, args.variant, data, TrackerSettings(
+                             drift=DriftParams() if args.drift_correction else None)))
     except TrackerBuildError as exc:
         raise TrackerSetupError(str(exc)) from None
     warm = steps.run("warm_up", "warm-up (compiling every kernel)", lambda: warm_up(make, data))
@@ -244,6 +251,7 @@ def _setup(args: argparse.Namespace):
                "actor_skeleton": actor.to_meta(), "database": len(db),
                "depth_timeout_s": settings.depth_timeout_s, "imu_only_hz": settings.imu_only_hz,
                "trust_clocks": settings.trust_clocks,
+               "drift_correction": bool(args.drift_correction),
                "setup_s": steps.seconds, "warm_up": warm.to_info()}
     return name, keys, zconfig, live, summary
 

@@ -38,8 +38,10 @@ def test_twist_angle_of_a_swing_and_a_twist():
     np.testing.assert_allclose(twist_angle(-q, Z), theta, atol=1e-12)
 
 
-def closed_loop(rate_deg_per_min, seconds, follow=0.5, seen=True, fps=30.0,
-                params=DriftParams()):
+EVERY = DriftParams(sensors=IMU_NAMES)
+
+
+def closed_loop(rate_deg_per_min, seconds, follow=0.5, seen=True, fps=30.0, params=EVERY):
     """Six sensors drifting at ``rate``; the 'fit' puts each bone ``follow`` of the way
     from the truth to the corrected sensor, as an IMU term in the energy pulls it.
     Returns the corrected readings' heading error (deg) at the end, per sensor."""
@@ -67,6 +69,14 @@ def test_a_drifting_sensor_is_brought_back_by_the_fit():
     assert after.max() == pytest.approx(0.5, abs=0.05)
 
 
+def test_only_the_chosen_sensors_are_corrected():
+    err = closed_loop(30.0, 30.0, params=DriftParams(sensors=("lleg",)))
+    assert err[IMU_NAMES.index("lleg")] < 1.0
+    others = np.delete(err, IMU_NAMES.index("lleg"))
+    np.testing.assert_allclose(others, np.abs(np.linspace(-15.0, 15.0, N))[
+        np.arange(N) != IMU_NAMES.index("lleg")], atol=0.1)
+
+
 def test_a_fit_that_follows_the_sensor_moves_nothing():
     """Where depth says nothing the fit follows the sensor: no residual, no change."""
     assert closed_loop(30.0, 10.0, follow=1.0).max() == pytest.approx(5.0, abs=0.1)
@@ -78,8 +88,10 @@ def test_one_wrong_frame_moves_a_sensor_by_at_most_its_share_of_the_limit():
     readings = np.tile(quat.IDENTITY, (N, 1))
     fit = quat.mul(rz(np.full(N, math.radians(90.0))), quat.conj(MOUNTS))   # 90° off
     e = drift.update(readings, fit, alignment, np.ones(N, bool), np.ones(N, bool), 1.0 / 30)
-    np.testing.assert_allclose(np.degrees(e), 90.0, atol=1e-9)
-    np.testing.assert_allclose(np.degrees(drift.offset), 10.0 / 60, atol=1e-9)
+    limbs = np.isin(IMU_NAMES, ("larm", "rarm", "lleg", "rleg"))   # the default's sensors
+    np.testing.assert_allclose(np.degrees(e), np.where(limbs, 90.0, 0.0), atol=1e-9)
+    np.testing.assert_allclose(np.degrees(drift.offset), np.where(limbs, 10.0 / 60, 0.0),
+                               atol=1e-9)
     drift.reset()
     assert (drift.offset == 0).all()
     np.testing.assert_array_equal(drift.apply(readings), readings)
@@ -104,6 +116,7 @@ def test_a_forearm_counts_by_its_bone_direction():
 
 def test_bad_settings_are_refused():
     for bad in (dict(time_constant_s=0.0), dict(max_residual_deg=-1.0),
-                dict(min_visibility=1.5), dict(time_constant_s=float("nan"))):
+                dict(min_visibility=1.5), dict(time_constant_s=float("nan")),
+                dict(sensors=("spine",))):
         with pytest.raises(ValueError):
             DriftParams(**bad)

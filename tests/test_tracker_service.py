@@ -12,10 +12,13 @@ from collections import Counter
 import numpy as np
 import pytest
 
+from common.sensors import IMU_NAMES
 from common import config
 from common.motion import load_motion
 from common.tracker.clock import ClockOffset, ClockSettings, StreamClocks
 from common.tracker.database import PoseDatabase
+from common.tracker.drift import DriftParams
+from common.tracker.pipeline import TrackerSettings
 from common.tracker.metrics import joint_errors
 from common.wire import schema
 from common.wire.recording import read_messages
@@ -231,6 +234,21 @@ def test_info_counts_what_happened(tracked, messages):
     assert offsets["fusepose/imu/body0"]["offset_ms"] == pytest.approx(2.0, abs=0.01)
     assert info["state"] == poses[-1].state
     assert info["process"]["rss_mb"] > 0
+    assert info["imu_heading_offsets_deg"] is None   # the drift correction is opt-in
+
+
+def test_the_drift_correction_reports_its_offsets(small_db, data, messages):
+    """With --drift-correction (TrackerSettings.drift) the info has each IMU's heading
+    offset: moved from 0 on the limbs the fit sees, never on the root and head."""
+    actor = load_motion(resolve_bvh(DEFAULT_CLIP, data)).skeleton
+    make = tracker_factory(actor, small_db[0], "hdbi", data, TrackerSettings(drift=DriftParams()))
+    live = LiveTracker("trk", make)
+    feed(live, messages)
+    heading = live.info()["imu_heading_offsets_deg"]
+    assert set(heading) == set(IMU_NAMES)
+    assert heading["root"] == heading["head"] == 0.0
+    assert any(heading[n] != 0.0 for n in ("larm", "rarm", "lleg", "rleg"))
+    assert max(abs(v) for v in heading.values()) < 20.0, str(heading)
 
 
 @pytest.mark.parametrize("silent", ["root", "rleg"])
@@ -238,7 +256,6 @@ def test_a_silent_sensor_keeps_tracking_and_is_named(make_tracker, messages, tra
     """One IMU reported failed in every bundle (as the gateway's --drop-sensor does):
     t0 aligns on the others, the frames are tracked with them (state "tracking", the
     inertial lookup in use, never depth-only after t0), and poses and info name it."""
-    from common.sensors import IMU_NAMES
     from services.eval import silenced
     _, full, _ = tracked
     quiet = [(k, r, silenced(m, frozenset([silent])) if isinstance(m, schema.ImuBundle) else m)

@@ -5,11 +5,11 @@ integrating the gyroscope (and a magnetometer indoors is no help): the
 heading drifts, ~1-2°/min for a calibrated Xsens, tens of degrees per minute
 for a hobby tracker, differently for every sensor.  t0 aligned the IMU frame
 with the camera once; after it a drifting sensor turns its limb about the
-vertical, and the drifting root turns the whole body.
+vertical.
 
-Each sensor b keeps a heading offset δ_b about the IMU frame's vertical z
-and the tracker reads q'_b = Rz(δ_b) ∘ q_S,b everywhere (lookup, global
-orientation, the IMU term).  After a frame whose depth fit sees the
+Each corrected sensor b (DriftParams.sensors: the forearms and lower legs)
+keeps a heading offset δ_b about the IMU frame's vertical z and the tracker
+reads q'_b = Rz(δ_b) ∘ q_S,b everywhere (lookup, the IMU term).  After a frame whose depth fit sees the
 sensor's body part, the reading the fitted bone implies is
 v_b = A⁻¹ ∘ R_b ∘ M_b (A the t0 alignment, R_b the bone's camera-space
 rotation, M_b its mount), and
@@ -17,8 +17,8 @@ rotation, M_b its mount), and
     e_b = twist_z(v_b ∘ q'_b⁻¹)   (the heading the fit and the sensor disagree by)
     δ_b ← δ_b + (Δt / τ) · clip(e_b, ±e_max)
 
-for the sensors the fit holds by their whole orientation (root, lower legs,
-head); a forearm, which the IMU term holds by its direction only (its twist
+for the sensors the fit holds by their whole orientation (the lower legs;
+the root and head, were they corrected); a forearm, which the IMU term holds by its direction only (its twist
 follows the elbow), gives the angle between the horizontal parts of the two
 bone axes instead, and nothing while it points within 30° of vertical.
 
@@ -28,6 +28,12 @@ does, δ_b follows the disagreement over τ.  The fit itself is pulled
 towards the sensor by the IMU term, so one frame's e_b is only part of the
 drift; the integral still settles where fit and sensor agree.  e_max keeps a
 frame with a wrong fit (an arm on the wrong side) from yanking a sensor.
+
+Off by default (TrackerSettings.drift = None; ``--drift-correction`` turns it
+on): with a sensor drifting tens of degrees a minute it takes a third to a
+half of the heading error out, but at an Xsens-like 2°/min it leaves the
+readings as they were and the benchmark's mean error a few mm worse
+(docs/benchmark.md, "IMU heading drift").
 See docs/tracker_stages.md, "IMU heading drift".
 """
 from __future__ import annotations
@@ -54,12 +60,18 @@ class DriftParams:
                                    #   loop's own time constant is several τ)
     max_residual_deg: float = 10.0  # e_max: one frame's disagreement counts at most this much
     min_visibility: float = 0.3    # V_b of the sensor's part for the fit to count
+    # The sensors corrected.  Not the root: the fit's trunk heading is the depth's
+    # weakest estimate (with it corrected, the root reading drifted 11-16° from the
+    # truth in 7-20 s at 2°/min), and not the head, a near-sphere to the camera.
+    sensors: tuple[str, ...] = ("larm", "rarm", "lleg", "rleg")
 
     def __post_init__(self):
         for name in ("time_constant_s", "max_residual_deg"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"DriftParams.{name} must be positive, got {v!r}")
+        if not set(self.sensors) <= set(IMU_NAMES):
+            raise ValueError(f"DriftParams.sensors must be among {IMU_NAMES}, got {self.sensors!r}")
         if not 0.0 <= self.min_visibility <= 1.0:
             raise ValueError(f"DriftParams.min_visibility must be in [0, 1], "
                              f"got {self.min_visibility!r}")
@@ -80,6 +92,7 @@ class HeadingCorrection:
             raise TypeError(f"need a DriftParams, got {type(params).__name__}")
         self.params = params
         self.offset = np.zeros(len(IMU_NAMES))   # δ_b, rad
+        self._corrected = np.array([n in params.sensors for n in IMU_NAMES])
         self._rot = np.tile(quat.IDENTITY, (len(IMU_NAMES), 1))
 
     def reset(self) -> None:
@@ -101,7 +114,7 @@ class HeadingCorrection:
         counted)."""
         virtual = quat.mul(quat.mul(quat.conj(alignment), bone_rot), MOUNTS)
         e, usable = residuals(corrected, virtual, whole)
-        e = np.where(seen & usable, e, 0.0)
+        e = np.where(seen & usable & self._corrected, e, 0.0)
         limit = math.radians(self.params.max_residual_deg)
         gain = min(1.0, max(dt, 0.0) / self.params.time_constant_s)
         self.offset = np.mod(self.offset + gain * np.clip(e, -limit, limit) + math.pi,

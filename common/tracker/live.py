@@ -30,6 +30,7 @@ import numpy as np
 
 from common.camera import Intrinsics, kinect_v1
 from common.net.service import LatencyWindow, RateMeter
+from common.sensors import IMU_NAMES
 from common.tracker.clock import StreamClocks
 from common.tracker.pipeline import Tracker, TrackResult
 from common.tracker.session import TrackingSession
@@ -288,5 +289,9 @@ class LiveTracker:
         log.info("re-initialised (t0): waiting for a frontal frame")
 
     def info(self) -> dict:
+        drift = self.session.tracker.drift
         return {**self.figures.snapshot(), "clock_offsets": self.times.clocks.snapshot(),
-                "trust_clocks": self.settings.trust_clocks}
+                "trust_clocks": self.settings.trust_clocks,
+                # Each IMU's heading correction (common.tracker.drift); None when off.
+                "imu_heading_offsets_deg": None if drift is None else
+                dict(zip(IMU_NAMES, np.degrees(drift.offset).round(2).tolist()))}

@@ -72,8 +72,9 @@ class TrackerSettings:
     orient_whole: tuple[str, ...] = ("lleg", "rleg", "head")
     solver: SolverParams = field(default_factory=SolverParams)
     dense: DenseParams = field(default_factory=DenseParams)   # the dense variant's stage 6
-    # IMU heading drift corrected from the depth fit after t0 (None: off).
-    drift: DriftParams | None = field(default_factory=DriftParams)
+    # IMU heading drift corrected from the depth fit after t0 (None: off, the default;
+    # common.tracker.drift says when it pays).
+    drift: DriftParams | None = None
 
 
 @dataclass(frozen=True)
