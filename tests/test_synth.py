@@ -149,6 +149,26 @@ def test_truth_is_bvh_fk_placed_by_camera_from_world(tmp_path, data, clip):
         assert err.max() < 1e-3
 
 
+def test_cli_sets_the_imus_drift_and_mounting(tmp_path):
+    """--imu-drift and --imu-mount reach the IMU model: its parameters and realised
+    draws are in the meta (for tests to compare; the tracker never reads them)."""
+    out = tmp_path / "imu.rec"
+    run = subprocess.run([sys.executable, "-m", "services.cli", "synth", CLIP, "-o", str(out),
+                          "--seconds", "0.3", "--imu-drift", "30", "--imu-mount", "90"],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    noise = RecordingReader(out).meta["noise"]
+    assert noise["imu"]["drift_deg_per_min"] == 30.0 and noise["imu"]["mount_error_deg"] == 90.0
+    mounts = np.array(noise["imu_realised"]["mount_errors"])
+    angles = np.degrees(2 * np.arccos(np.clip(np.abs(mounts[:, 0]), 0, 1)))
+    assert angles.max() <= 90.0 and angles.max() > 20.0
+    assert np.abs(noise["imu_realised"]["drift_deg_per_min"]).max() > 5.0
+    bad = subprocess.run([sys.executable, "-m", "services.cli", "synth", CLIP, "-o",
+                          str(tmp_path / "x.rec"), "--imu-mount", "200"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "mount_error_deg" in bad.stderr and "Traceback" not in bad.stderr
+
+
 def test_cli_reports_missing_and_malformed_clips(tmp_path):
     missing = subprocess.run([sys.executable, "-m", "services.cli", "synth", "nope.bvh", "-o",
                               str(tmp_path / "x.rec")], capture_output=True, text=True)
