@@ -20,9 +20,9 @@ from common import config
 from common.sensors import IMU_NAMES
 from common.skeleton import EVAL_JOINTS, Skeleton
 from common.tracker.database import DatabaseError, PoseDatabase
+from common.tracker.drift import DriftParams
 from common.tracker.factory import TrackerBuildError, TrackerFactory, tracker_factory
 from common.tracker.metrics import IN_VIEW_MIN, SequenceErrors, joint_errors
-from common.tracker.drift import DriftParams
 from common.tracker.pipeline import TrackerSettings
 from common.tracker.session import TrackingSession
 from common.tracker.variants import DEFAULT_VARIANT, NAMES as VARIANTS
