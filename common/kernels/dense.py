@@ -13,10 +13,10 @@ With the twist of DOF k, ξ_k = (a_k, p_j × a_k), and ω = (v × g, g) this is
 ξ_k · ω for every DOF at or above the joints that skin the vertex, so the
 rows' share of JᵀWJ is summed as 6×6 blocks w ω ωᵀ per joint and spread
 over the DOFs once per build (:func:`rows_into_equations`); only a blended
-vertex's deeper joints get entries of their own.  The IMU rows (an axis fixed in bone b,
-rotated by the bone's global rotation, against the measured axis) have
-∂d/∂θ_k = a_k × d; the temporal and limit rows are per parameter.  Terms are robust
-(Geman–McClure ρ(s) = s²/(1+s²) of the residual in units of its scale,
+vertex's deeper joints get entries of their own.  The IMU rows (an axis
+fixed in bone b, rotated by the bone's global rotation, against the
+measured axis) have ∂d/∂θ_k = a_k × d; the temporal and limit rows are per
+parameter.  Terms are robust (Geman–McClure ρ(s) = s²/(1+s²) of the residual in units of its scale,
 reweighted every association) and each is a mean over its rows, so every
 term's weight reads the same whatever the person's size in the image.
 Weights and scales: :class:`common.tracker.dense.DenseWeights`.
