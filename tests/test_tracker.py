@@ -16,7 +16,7 @@ from common.tracker.database import PoseDatabase
 from common.tracker.imu_sync import ImuBuffer
 from common.tracker.metrics import joint_errors
 from common.tracker.orientation import RootOrientation
-from common.tracker.variants import NAMES as VARIANTS
+from common.tracker.variants import DEFAULT_VARIANT, NAMES as VARIANTS
 from common.wire import schema
 from common.wire.recording import RecordingReader, read_messages
 from services.eval import track_recording
@@ -194,7 +194,7 @@ def test_eval_command_writes_json_poses_and_plots(small_db, clip_recording, tmp_
     depth_t = [m.t for _, _, m in read_messages(clip_recording, "fusepose/depth")]
     pose_t = [m.t for _, _, m in read_messages(poses, "fusepose/pose")]
     assert pose_t == depth_t  # one pose per frame, stamped with the frame's capture time
-    assert RecordingReader(poses).meta["tracker_variant"] == "hdb"
+    assert RecordingReader(poses).meta["tracker_variant"] == DEFAULT_VARIANT   # no --variant
     assert len(list(plots.glob("*.png"))) == 1
 
 
