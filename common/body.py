@@ -243,14 +243,19 @@ class BodyModel:
             offsets[j] = quat.rotate(quat.conj(bind[p]), self.joints[j] - self.joints[p])
         return Skeleton(offsets=offsets)
 
-    def fit(self, actor: Skeleton) -> "FittedBody":
+    def fit(self, actor: Skeleton, girth: float = 1.0) -> "FittedBody":
         """Scale the mesh to an actor skeleton; posing then uses the actor's FK.
 
         Limb bones stretch along the bone to the actor's bone length (girth by
         the height ratio σ); the torso takes a per-axis scale fitted to the
-        actor's hips, shoulders and head; hands and toes scale by σ.
+        actor's hips, shoulders and head; hands and toes scale by σ.  ``girth``
+        widens the limbs' cross-sections and the torso's width and depth on top
+        of that (a heavier or slimmer person on the same skeleton), leaving
+        every joint where it was.
         """
         offsets = _check_actor(actor)
+        if not (isinstance(girth, (int, float)) and 0.5 <= girth <= 2.0):
+            raise BodyError(f"girth must be a number in 0.5-2, got {girth!r}")
         target = _tpose_positions(offsets)
         mesh_pos = _tpose_positions(self.mesh_skeleton().offsets)
         sigma = _height(target) / _height(mesh_pos)
@@ -270,20 +275,23 @@ class BodyModel:
         for j, name in enumerate(JOINTS):
             m = _MAIN_CHILD[j]
             if name in _TORSO:
-                bind[j], a = canon[j], np.diag(scale)
+                bind[j], a = canon[j], np.diag(scale * (girth, 1.0, girth))
                 for c in _CHILDREN[j]:
                     land[c] = land[j] + scale * (mesh_pos[c] - mesh_pos[j])
             elif m >= 0:
-                bind[j], a, land[m] = self._aim(j, canon[j], target[m] - land[j], land[j], sigma)
+                bind[j], a, land[m] = self._aim(j, canon[j], target[m] - land[j], land[j], sigma,
+                                                girth)
             else:
                 bind[j], a = bind[PARENTS[j]], sigma * np.eye(3)
             lin[j] = a @ quat.to_matrix(bind[j]).T
             off[j] = land[j] - target[j] - lin[j] @ self.joints[j]
         bind_root = self.joints[0] - quat.rotate(bind[0], land[0]) - offsets[0]
         return FittedBody(model=self, actor=Skeleton(offsets=offsets), bind_rot=bind,
-                          inv_bind_lin=lin, inv_bind_off=off, bind_root=bind_root)
+                          inv_bind_lin=lin, inv_bind_off=off, bind_root=bind_root,
+                          girth=float(girth))
 
-    def _aim(self, j: int, canon: np.ndarray, want: np.ndarray, start: np.ndarray, sigma: float):
+    def _aim(self, j: int, canon: np.ndarray, want: np.ndarray, start: np.ndarray, sigma: float,
+             girth: float):
         """Bind rotation, scale and child landing of a limb bone aimed at the actor's child joint."""
         m = _MAIN_CHILD[j]
         bone = self.joints[m] - self.joints[j]
@@ -293,7 +301,8 @@ class BodyModel:
             aim, stretch = quat.rotate(quat.conj(canon), _unit(bone)), sigma
         else:
             aim, stretch = _unit(want), np.linalg.norm(want) / length
-        a = sigma * np.eye(3) + (stretch - sigma) * np.outer(aim, aim)
+        cross = sigma * girth
+        a = cross * np.eye(3) + (stretch - cross) * np.outer(aim, aim)
         return _swing(aim, _unit(bone)), a, start + stretch * length * aim
 
 
@@ -315,6 +324,7 @@ class FittedBody:
     inv_bind_lin: np.ndarray  # (J, 3, 3) A_j B_j^-1
     inv_bind_off: np.ndarray  # (J, 3) c_j - A_j B_j^-1 J_j
     bind_root: np.ndarray     # (3,) root position of the bind pose
+    girth: float = 1.0        # cross-section scale on top of the skeleton's (BodyModel.fit)
 
     @property
     def tris(self) -> np.ndarray:

@@ -21,7 +21,9 @@ from common.sensors import IMU_NAMES
 from common.skeleton import EVAL_JOINTS, Skeleton
 from common.tracker.database import DatabaseError, PoseDatabase
 from common.tracker.drift import DriftParams
-from common.tracker.factory import TrackerBuildError, TrackerFactory, tracker_factory
+from common.tracker.calibration import BONES, bone_lengths
+from common.tracker.factory import (TrackerBuildError, TrackerFactory, calibrating_factory,
+                                    template_actor, tracker_factory)
 from common.tracker.metrics import IN_VIEW_MIN, SequenceErrors, joint_errors
 from common.tracker.pipeline import TrackerSettings
 from common.tracker.session import TrackingSession
@@ -31,6 +33,9 @@ from common.wire.recording import RecordingError, RecordingReader, RecordingWrit
 
 PLOT_JOINTS = ("Head", "LeftHand", "RightHand", "LeftForeArm", "RightForeArm",
                "LeftFoot", "RightFoot", "LeftLeg", "RightLeg", "Spine1")
+
+
+ACTORS = ("recording", "estimate", "template")
 
 
 def add_parser(sub) -> None:
@@ -52,6 +57,11 @@ def add_parser(sub) -> None:
                    help="correct each forearm and lower-leg IMU's heading drift from the depth "
                         "fit (for sensors that drift tens of degrees a minute; "
                         "docs/tracker_stages.md)")
+    p.add_argument("--actor", choices=ACTORS, default="recording",
+                   help="the skeleton the tracker gets: recording (the meta's actor, the "
+                        "default: the truth, for ablations), estimate (calibrated from the "
+                        "sensors' first seconds, as the live tracker does with no actor "
+                        "option: the realistic protocol) or template (the uncalibrated start)")
     p.add_argument("--data", help="data folder (default: $FUSEPOSE_DATA or ../shared/data)")
 
 
@@ -91,24 +101,22 @@ def silenced(bundle: schema.ImuBundle, drop: frozenset[str]) -> schema.ImuBundle
 
 def track_recording(path: Path, db: PoseDatabase, variant: str, data: Path,
                     poses_out: Path | None = None, drop: frozenset[str] = frozenset(),
-                    settings: TrackerSettings = TrackerSettings()) -> dict:
+                    settings: TrackerSettings = TrackerSettings(),
+                    actor: str = "recording") -> dict:
+    """Track one recording as a live tracker would and score it against its truth.
+    ``actor`` (ACTORS): whose skeleton the tracker gets: the recording's meta (the
+    truth, for ablations), an estimate from the sensors (the actor calibration, as a
+    tracker given no actor makes it live), or the template it starts from."""
     reader = RecordingReader(path)
-    if "actor" not in reader.meta:
-        raise RecordingError(f"{path}: its meta has no actor skeleton (DESIGN §6), "
-                             "so there is nothing to fit the body model to")
-    actor = Skeleton.from_meta(reader.meta["actor"])
-    make = tracker_factory(actor, db, variant, data, settings)
+    make, calibrating = _actor_factory(reader, path, db, variant, data, settings, actor)
     warm_up(reader, make)
     counters = schema.RejectCounter()
     session = None
     truth: dict[float, schema.PoseMessage] = {}
     tracked: list[tuple[schema.PoseMessage, object]] = []
+    records: list[tuple[str, float, bytes]] = []
     pipeline_s = 0.0
     source = f"eval-{variant}"
-    writer = RecordingWriter(poses_out, {
-        **reader.meta, "tracker_variant": variant, "tracked_from": path.name,
-        "trackers": {source: {"actor": actor.to_meta(), "variant": variant}},
-    }) if poses_out else None
     try:
         for key, t_recv, payload in reader:
             try:
@@ -121,19 +129,71 @@ def track_recording(path: Path, db: PoseDatabase, variant: str, data: Path,
             elif isinstance(msg, schema.DepthFrame):
                 if session is None:
                     session = TrackingSession(make(msg.intrinsics()), source=source,
-                                              clock=lambda: t_recv)
+                                              clock=lambda: t_recv, calibrating=calibrating)
                 began = time.perf_counter()
                 pose, result = session.on_depth(msg)
                 pipeline_s += time.perf_counter() - began
                 tracked.append((pose, result))
-                if writer is not None:
-                    writer.write(f"fusepose/pose/{source}", t_recv, schema.encode(pose))
+                records.append((f"fusepose/pose/{source}", t_recv, schema.encode(pose)))
             elif msg.type == "truth":
                 truth[round(msg.t, 6)] = msg
     finally:
-        if writer is not None:
-            writer.close()
-    return _score(path, variant, tracked, truth, pipeline_s, counters)
+        if poses_out is not None:
+            # Written at the end, so the meta holds the actor the calibration estimated.
+            _write_poses(poses_out, reader.meta, path, source, variant,
+                         _tracker_meta(session, make, variant, actor), records)
+    scores = _score(path, variant, tracked, truth, pipeline_s, counters)
+    return {**scores, **_actor_scores(reader.meta, session, make, actor)}
+
+
+def _actor_factory(reader, path, db, variant, data, settings, actor):
+    """The first trackers' factory, and the calibration cycle when ``actor`` is estimate."""
+    if actor == "estimate":
+        calibrating = calibrating_factory(db, variant, data, settings)
+        return calibrating.factory, calibrating
+    if actor == "template":
+        return tracker_factory(template_actor(data), db, variant, data, settings), None
+    if "actor" not in reader.meta:
+        raise RecordingError(f"{path}: its meta has no actor skeleton (DESIGN §6); "
+                             "track it with --actor estimate")
+    return tracker_factory(Skeleton.from_meta(reader.meta["actor"]), db, variant, data,
+                           settings), None
+
+
+def _tracker_meta(session, make, variant: str, actor: str) -> dict:
+    """What the pose recording's meta says of the tracker: the skeleton it tracked with
+    at the end (the estimate, once calibrated) and how it got it."""
+    cal = None if session is None else session.calibrating
+    factory = make if cal is None else cal.factory
+    meta = {"actor": factory.actor.to_meta(), "variant": variant, "actor_mode": actor,
+            "girth": factory.fitted.girth}
+    if cal is not None:
+        meta["calibration"] = cal.snapshot()
+    return meta
+
+
+def _write_poses(out: Path, meta: dict, path: Path, source: str, variant: str, tracker: dict,
+                 records: list) -> None:
+    with RecordingWriter(out, {**meta, "tracker_variant": variant, "tracked_from": path.name,
+                               "trackers": {source: tracker}}) as writer:
+        for key, t_recv, payload in records:
+            writer.write(key, t_recv, payload)
+
+
+def _actor_scores(meta: dict, session, make, actor: str) -> dict:
+    """The actor mode, the calibration's figures, and the skeleton's bone-length error
+    against the recording's actor (scoring only: the tracker never read it)."""
+    out = {"actor": actor}
+    cal = None if session is None else session.calibrating
+    if cal is not None:
+        out["calibration"] = cal.snapshot()
+    used = (make if cal is None else cal.factory).actor
+    if "actor" in meta:
+        err = np.abs(bone_lengths(used) - bone_lengths(Skeleton.from_meta(meta["actor"])))
+        out["bone_error_mm"] = float(err.mean() * 1000)
+        out["bone_errors_mm"] = {f"{a}-{b}": round(float(e) * 1000, 1)
+                                 for (a, b), e in zip(BONES, err)}
+    return out
 
 
 def _score(path, variant, tracked, truth, pipeline_s, counters) -> dict:
@@ -205,7 +265,7 @@ def main(args: argparse.Namespace) -> int:
         out = _poses_path(args.poses_out, rec, many) if args.poses_out else None
         try:
             r = track_recording(rec, db, args.variant, data, out, frozenset(args.drop_sensor),
-                                settings)
+                                settings, args.actor)
         except RecordingError as exc:  # its message names the file already
             print(f"fusepose eval: {exc}", file=sys.stderr)
             return 2
@@ -216,7 +276,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"{r['sequence']:<24} {args.variant:<6} {r.get('mean_mm', float('nan')):7.1f} mm "
               f"(root-relative {r.get('root_relative_mean_mm', float('nan')):6.1f} mm) "
               f"{r['frames']:5d} frames  optical {r['lookup_share'].get('optical', 0):.2f}  "
-              f"{r['fps']:6.1f} frames/s")
+              f"{r['fps']:6.1f} frames/s" + _actor_line(r))
         if args.plots:
             Path(args.plots).mkdir(parents=True, exist_ok=True)
             plot_errors(r, Path(args.plots) / f"{r['sequence']}-{args.variant}.png")
@@ -225,6 +285,17 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=1))
     return 0
+
+
+def _actor_line(r: dict) -> str:
+    if r["actor"] == "recording":
+        return ""
+    cal = r.get("calibration") or {}
+    est = cal.get("estimate") or {}
+    bones = f"  bones {r['bone_error_mm']:.1f} mm" if "bone_error_mm" in r else ""
+    return (f"  actor {r['actor']}{bones}" + (f" (calibration {cal['state']}, {est['frames']} "
+            f"frames over {est['data_s']:.1f} s, {est['compute_s']:.1f} s compute)" if est
+            else f" (calibration {cal['state']})" if cal else ""))
 
 
 def _summary(results: list[dict], variant: str) -> dict:

@@ -14,6 +14,13 @@ lookup at ``--imu-only-rate``), ``lost`` (the pipeline found nobody, or no
 usable data at all: a pose at ``common.tracker.live.LOST_HZ`` with the last pose).  The
 queryable ``{prefix}/calibrate/{id}`` re-initialises (t0) at once.
 
+Given no ``--actor*`` option the tracker calibrates the person's skeleton and
+girth (``common.tracker.calibrating``): it tracks on a template actor, with
+poses ``init`` and the info's state ``calibrating``, until the first seconds
+in which the whole body is seen have been fitted on a worker thread; then the
+estimate tracks (the info's ``calibration`` and ``actor_skeleton``).  The
+calibrate queryable starts that again too.
+
 Start-up: the actor, the pose database (built when missing), the tracker
 factory and a warm-up that compiles every numba kernel the pipeline runs
 (``common.tracker.warm_up``) all happen before the service announces itself:
@@ -45,7 +52,7 @@ from common.net.transport import Keys, TransportError, add_zenoh_args, check_nam
 from common.skeleton import Skeleton
 from common.tracker.database import DatabaseError, PoseDatabase
 from common.tracker.drift import DriftParams
-from common.tracker.factory import TrackerBuildError, tracker_factory
+from common.tracker.factory import TrackerBuildError, calibrating_factory, tracker_factory
 from common.tracker.live import LiveSettings, LiveSettingsError, LiveTracker
 from common.tracker.pipeline import TrackerSettings
 from common.tracker.variants import DEFAULT_VARIANT, NAMES as VARIANTS
@@ -69,8 +76,9 @@ class TrackerSetupError(RuntimeError):
 
 # --- actor and database -------------------------------------------------------------------
 
-def load_actor(args: argparse.Namespace, data: Path) -> tuple[Skeleton, str]:
-    """The actor skeleton of the options and where it came from (see add_parser)."""
+def load_actor(args: argparse.Namespace, data: Path) -> tuple[Skeleton | None, str]:
+    """The actor skeleton of the options and where it came from (see add_parser); None
+    without an actor option: the tracker calibrates one from the sensors."""
     try:
         if args.actor:
             path = Path(args.actor)
@@ -90,8 +98,10 @@ def load_actor(args: argparse.Namespace, data: Path) -> tuple[Skeleton, str]:
             if not isinstance(meta, dict) or "actor" not in meta:
                 raise TrackerSetupError(f"--actor-from {path}: the recording's meta has no actor")
             return Skeleton.from_meta(meta["actor"]), f"recording {path.name}"
+        if not args.actor_clip:
+            return None, "estimate (calibrated from the sensors)"
         from common.motion import MotionError, load_motion
-        clip = args.actor_clip or config.DEFAULT_CLIP
+        clip = args.actor_clip
         try:
             return load_motion(config.resolve_bvh(clip, data)).skeleton, f"clip {clip}"
         except MotionError as exc:
@@ -130,7 +140,8 @@ class CalibrationRequests:
             ticket = self._requested
             done = self._cond.wait_for(lambda: self._done >= ticket, self._wait_s)
         return {"recalibrated": bool(done), "t": time.time(),
-                "detail": "t0 alignment reset; the next frontal frame aligns again" if done
+                "detail": "t0 alignment reset (and the actor calibration, when it calibrates "
+                          "one); the next frontal frame aligns again" if done
                 else f"the tracker did not get to it within {self._wait_s:g} s"}
 
     def serve(self, live: LiveTracker) -> None:
@@ -195,8 +206,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"tracker variant (default: {DEFAULT_VARIANT}; dense is the most "
                         "accurate, at 80-125 frames/s against the 120 frames/s budget; "
                         "hdb is the paper's method; docs/benchmark.md)")
-    g = p.add_argument_group("actor (the person's skeleton; default: the skeleton of the "
-                             "demo's synthetic clip, what the synthetic gateways render)")
+    g = p.add_argument_group("actor (the person's skeleton; default: calibrated from the first "
+                             "seconds of depth in which the whole body is seen, the info's "
+                             "calibration; the calibrate queryable starts it again)")
     x = g.add_mutually_exclusive_group()
     x.add_argument("--actor", metavar="JSON", help="a skeleton as Skeleton.to_meta() writes it "
                                                    "(joints, parents, offsets in metres)")
@@ -237,18 +249,28 @@ def _setup(args: argparse.Namespace):
     actor, actor_source = load_actor(args, data)
     steps = SetupSteps()
     db = steps.run("database", "pose database", lambda: load_database(args.db, data))
+    tracker_settings = TrackerSettings(drift=DriftParams() if args.drift_correction else None)
+    calibrating = None
     try:
-        make = steps.run("actor", "body model and database fitted to the actor",
-                         lambda: tracker_factory(actor, db, args.variant, data, TrackerSettings(
-                             drift=DriftParams() if args.drift_correction else None)))
+        if actor is None:
+            calibrating = steps.run(
+                "actor", "body model and database fitted to the template actor",
+                lambda: calibrating_factory(db, args.variant, data, tracker_settings,
+                                            background=True))
+            make = calibrating.factory
+        else:
+            make = steps.run("actor", "body model and database fitted to the actor",
+                             lambda: tracker_factory(actor, db, args.variant, data,
+                                                     tracker_settings))
     except TrackerBuildError as exc:
         raise TrackerSetupError(str(exc)) from None
-    warm = steps.run("warm_up", "warm-up (compiling every kernel)", lambda: warm_up(make, data))
+    warm = steps.run("warm_up", "warm-up (compiling every kernel)",
+                     lambda: warm_up(make, data, calibrating=calibrating))
     log.info("warm-up: %d frames tracked (%s): every kernel compiled", warm.frames,
              ", ".join(f"{k} {v}" for k, v in sorted(warm.states.items())))
-    live = LiveTracker(name, make, settings)
+    live = LiveTracker(name, make, settings, calibrating=calibrating)
     summary = {"variant": args.variant, "actor": actor_source,
-               "actor_skeleton": actor.to_meta(), "database": len(db),
+               "actor_skeleton": make.actor.to_meta(), "database": len(db),
                "depth_timeout_s": settings.depth_timeout_s, "imu_only_hz": settings.imu_only_hz,
                "trust_clocks": settings.trust_clocks,
                "drift_correction": bool(args.drift_correction),

@@ -51,12 +51,13 @@ def _rig(fitted: FittedBody) -> Rig:
     if m.w_idx.min() < 0 or m.w_idx.max() >= len(JOINTS):
         raise EnergyError("skinning weights index joints outside the skeleton")
     c = np.ascontiguousarray
+    own = np.array   # a copy: PoseModel.refit writes these in place
     adj_start, adj = _adjacency(m.tris, len(m.verts))
-    return Rig(parents=c(PARENTS, np.int32), offsets=c(fitted.actor.offsets, np.float64),
+    return Rig(parents=c(PARENTS, np.int32), offsets=own(fitted.actor.offsets, np.float64),
                col_start=col_start, cols=np.concatenate(cols).astype(np.int32),
                dof_axis=c(DOF_AXIS, np.float64),
                trans=np.flatnonzero(DOF_TRANSLATION).astype(np.int32),
-               lin=c(fitted.inv_bind_lin, np.float64), off=c(fitted.inv_bind_off, np.float64),
+               lin=own(fitted.inv_bind_lin, np.float64), off=own(fitted.inv_bind_off, np.float64),
                verts=c(m.verts, np.float64), w_idx=c(m.w_idx, np.int32),
                w_val=c(m.w_val, np.float64), adj_start=adj_start, adj=adj)
 
@@ -108,6 +109,17 @@ class PoseModel:
     @property
     def n_vertices(self) -> int:
         return len(self.rig.verts)
+
+    def refit(self, fitted: FittedBody) -> None:
+        """Pose another fit of the same body model from now on (the actor calibration's
+        trials): the rig's skeleton and bind arrays change in place, so solvers built
+        on this model follow without being rebuilt."""
+        if not isinstance(fitted, FittedBody) or fitted.model is not self.fitted.model:
+            raise EnergyError("refit needs a fit of the same body model")
+        self.rig.offsets[:] = fitted.actor.offsets
+        self.rig.lin[:] = fitted.inv_bind_lin
+        self.rig.off[:] = fitted.inv_bind_off
+        self.fitted = fitted
 
     def joints(self, params) -> tuple[np.ndarray, np.ndarray]:
         """Joint positions (J, 3) and global rotations (J, 4) in pose ``params``."""

@@ -13,8 +13,10 @@ from pathlib import Path
 
 from common.body import BodyError, BodyModel, FittedBody
 from common.camera import Intrinsics
-from common.config import DataError
+from common.config import DEFAULT_CLIP, DataError, resolve_bvh
 from common.skeleton import Skeleton
+from common.tracker.calibrating import Calibrating
+from common.tracker.calibration import CalibrationParams, CalibrationResult
 from common.tracker.database import ActorDatabase, DatabaseError, PoseDatabase
 from common.tracker.lookup import LookupStage
 from common.tracker.pipeline import Tracker, TrackerSettings
@@ -42,16 +44,44 @@ class TrackerFactory:
 
 
 def tracker_factory(actor: Skeleton, db: PoseDatabase, variant: str | Variant, data: Path,
-                    settings: TrackerSettings = TrackerSettings()) -> TrackerFactory:
-    """The body mesh of ``data``, fitted to ``actor``; ``db`` retargeted to it; for the
-    ``hdbr`` kind of variant its rendered optical index (minutes the first time for an
-    actor, then cached: at start-up, never inside a frame)."""
+                    settings: TrackerSettings = TrackerSettings(), girth: float = 1.0,
+                    body: BodyModel | None = None) -> TrackerFactory:
+    """The body mesh of ``data`` (or ``body``), fitted to ``actor`` with ``girth``; ``db``
+    retargeted to it; for the ``hdbr`` kind of variant its rendered optical index
+    (minutes the first time for an actor, then cached: at start-up, never inside a
+    frame)."""
     var = variant if isinstance(variant, Variant) else variant_named(variant)
     try:
-        body = BodyModel.load("tracker", data=data)
-        fitted = body.fit(actor)
+        body = body or BodyModel.load("tracker", data=data)
+        fitted = body.fit(actor, girth=girth)
         adb = db.for_actor(actor, body)
     except (BodyError, DatabaseError, DataError) as exc:
         raise TrackerBuildError(str(exc)) from None
     index = RenderedIndex.cached(adb, fitted) if var.optical_index == "rendered" else None
     return TrackerFactory(actor, fitted, adb, var, settings, index)
+
+
+def template_actor(data: Path) -> Skeleton:
+    """The actor a tracker starts on when it is given none: the skeleton of the embedded
+    default clip (``config.DEFAULT_CLIP``), which the actor calibration then adapts."""
+    from common.motion import MotionError, load_motion
+    try:
+        return load_motion(resolve_bvh(DEFAULT_CLIP, data)).skeleton
+    except (FileNotFoundError, MotionError, OSError) as exc:
+        raise TrackerBuildError(f"template actor {DEFAULT_CLIP}: {exc}") from None
+
+
+def calibrating_factory(db: PoseDatabase, variant: str | Variant, data: Path,
+                        settings: TrackerSettings = TrackerSettings(),
+                        params: CalibrationParams = CalibrationParams(),
+                        background: bool = False) -> Calibrating:
+    """The actor calibration's cycle for trackers of ``variant``: the template's
+    trackers first, then those of the estimate (``Calibrating.factory``)."""
+    template = template_actor(data)
+    first = tracker_factory(template, db, variant, data, settings)
+    body = first.fitted.model
+
+    def rebuild(result: CalibrationResult) -> TrackerFactory:
+        return tracker_factory(result.actor, db, variant, data, settings, result.girth, body)
+
+    return Calibrating(body, template, first, rebuild, params, background)

@@ -31,6 +31,7 @@ import numpy as np
 from common.camera import Intrinsics, kinect_v1
 from common.net.service import LatencyWindow, RateMeter
 from common.sensors import IMU_NAMES
+from common.tracker.calibrating import Calibrating
 from common.tracker.clock import StreamClocks
 from common.tracker.pipeline import Tracker, TrackResult
 from common.tracker.session import TrackingSession
@@ -217,12 +218,15 @@ class LiveTracker:
 
     def __init__(self, name: str, make_tracker: Callable[[Intrinsics], Tracker],
                  settings: LiveSettings = LiveSettings(), clock: Callable[[], float] = time.time,
-                 default_intrinsics: Intrinsics | None = None):
+                 default_intrinsics: Intrinsics | None = None,
+                 calibrating: Calibrating | None = None):
         self.name = name
         self.settings = settings
         self._make_tracker = make_tracker
+        self.calibrating = calibrating   # the actor calibration, when given no actor
         self.intrinsics = default_intrinsics or kinect_v1()
-        self.session = TrackingSession(make_tracker(self.intrinsics), name, clock=clock)
+        self.session = TrackingSession(make_tracker(self.intrinsics), name, clock=clock,
+                                       calibrating=calibrating)
         self.times = StreamTimes(settings.trust_clocks)
         self.idle_policy = IdlePolicy(settings)
         self.figures = LiveFigures()
@@ -244,7 +248,8 @@ class LiveTracker:
         if intr != self.intrinsics:
             log.info("camera %s: %dx%d, fx %.1f: tracker rebuilt for it", frame.sensor,
                      intr.width, intr.height, intr.fx)
-            self.session.tracker = self._make_tracker(intr)
+            make = self._make_tracker if self.calibrating is None else self.calibrating.factory
+            self.session.tracker = make(intr)
             self.intrinsics = intr
             self.figures.count("tracker_rebuilds")
         t_local = self.times.local(key, frame.t, t_recv)
@@ -283,14 +288,25 @@ class LiveTracker:
         return msg
 
     def recalibrate(self) -> None:
-        """Re-initialise (t0) now: the next frontal frame fixes the alignment again."""
+        """Re-initialise (t0) now: the next frontal frame fixes the alignment again; a
+        tracker that calibrates its actor starts that again too."""
         self.session.recalibrate()
         self.figures.count("calibrations")
-        log.info("re-initialised (t0): waiting for a frontal frame")
+        log.info("re-initialised (t0): waiting for a frontal frame%s",
+                 "" if self.calibrating is None else "; actor calibration restarted")
 
     def info(self) -> dict:
         drift = self.session.tracker.drift
-        return {**self.figures.snapshot(), "clock_offsets": self.times.clocks.snapshot(),
+        figures = self.figures.snapshot()
+        cal = self.calibrating
+        if cal is not None:
+            figures["calibration"] = cal.snapshot()
+            if cal.active:
+                figures["state"] = "calibrating"
+        fitted = self.session.tracker.model.fitted
+        return {**figures, "clock_offsets": self.times.clocks.snapshot(),
+                # The skeleton tracked with now (the estimate, once calibrated).
+                "actor_skeleton": fitted.actor.to_meta(), "girth": fitted.girth,
                 "trust_clocks": self.settings.trust_clocks,
                 # Each IMU's heading correction (common.tracker.drift); None when off.
                 "imu_heading_offsets_deg": None if drift is None else

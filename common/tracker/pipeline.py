@@ -43,7 +43,7 @@ from common.tracker.imu_sync import ImuSample
 from common.tracker.optimize import Solver, SolverParams
 from common.tracker.orientation import RootOrientation, torso_front
 from common.tracker.rendered_index import RenderedIndex
-from common.tracker.segmentation import Segmenter
+from common.tracker.segmentation import Segmentation, Segmenter
 from common.tracker.variants import Variant, variant as variant_named
 from common.tracker.visibility import Visibility, VisibilityModel
 
@@ -81,6 +81,7 @@ class TrackerSettings:
 class FrameTrace:
     """What each stage decided in one frame; None where a stage did not run."""
     n_points: int = 0                        # 1: the person's pixels
+    segmentation: Segmentation | None = None  # 1: the person as segmented
     extrema: Extrema | None = None           # 2: geodesic extrema of the observed person
     heading: float | None = None             # 3: root heading ψ (rad) the lookups used
     aligned: bool = False                    # 3: the IMUs were aligned (t0 done) here
@@ -164,6 +165,16 @@ class Tracker:
         self._drift_t = None
         self.last = self.before = None
 
+    def adopt(self, other: "Tracker") -> None:
+        """Carry on from ``other`` (the same camera, another actor: the actor calibration's
+        switch): its room model, IMU alignment, drift offsets and last poses."""
+        self.segmenter = other.segmenter
+        self.orientation = other.orientation
+        if self.drift is not None and other.drift is not None:
+            self.drift = other.drift
+        self._drift_t = other._drift_t
+        self.last, self.before = other.last, other.before
+
     # ------------------------------------------------------------------ per frame
     def process(self, depth: np.ndarray, scale: float, imu: ImuSample | None) -> TrackResult:
         result = self._process(depth, scale, imu)
@@ -201,7 +212,7 @@ class Tracker:
         clock.lap("orientation")
         # 4 database lookups and Eq. 8
         found = self.lookup(ext, seg.centroid, heading, imu.quat if aligned else None, present)
-        trace = FrameTrace(seg.n, ext, heading, aligned, found)
+        trace = FrameTrace(seg.n, seg, ext, heading, aligned, found)
         if found.kind == "none":  # too few extrema and no IMU: nothing to look up
             return self._lost(dataclasses.replace(trace, timings_ms=clock.laps_ms()))
         x_db = lookup.pose_in_camera(self.adb, found.chosen.index, heading, seg.centroid)

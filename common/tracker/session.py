@@ -12,15 +12,22 @@ from __future__ import annotations
 import time
 
 from common.skeleton import JOINTS, PARENTS
+from common.tracker.calibrating import Calibrating
 from common.tracker.imu_sync import ImuBuffer
 from common.tracker.pipeline import Tracker, TrackResult
 from common.wire import schema
 
 
 class TrackingSession:
-    def __init__(self, tracker: Tracker, source: str, clock=time.time):
+    """``calibrating``: the actor calibration's cycle when the session was given no
+    actor (its frames are offered after each tracked frame; its poses are "init" until
+    the estimate's tracker takes over)."""
+
+    def __init__(self, tracker: Tracker, source: str, clock=time.time,
+                 calibrating: Calibrating | None = None):
         self.tracker = tracker
         self.source = source
+        self.calibrating = calibrating
         self.imu = ImuBuffer()
         self._clock = clock
         self._seq = 0
@@ -34,7 +41,15 @@ class TrackingSession:
         ``stamp`` (default ``frame.t``: a service pairs on its own clock and stamps
         with the sender's)."""
         sample = self.imu.at(frame.t) if self.tracker.uses_imu else None
-        result = self.tracker.process(frame.image_u16(), frame.scale, sample)
+        depth = frame.image_u16()
+        result = self.tracker.process(depth, frame.scale, sample)
+        cal = self.calibrating
+        if cal is not None and cal.active:
+            estimate = cal.step(self.tracker, frame.t, result, depth, frame.scale)
+            if estimate is not None:
+                self.tracker = estimate
+            if result.state != "lost":
+                result.state = "init"   # tracked on the template actor
         return self.message(result, frame.t if stamp is None else stamp), result
 
     def imu_only(self, t_imu: float, stamp: float) -> tuple[schema.PoseMessage, TrackResult] | None:
@@ -58,4 +73,7 @@ class TrackingSession:
         return msg
 
     def recalibrate(self) -> None:
+        """t0 again, and with a calibration cycle the actor too."""
         self.tracker.reset()
+        if self.calibrating is not None:
+            self.calibrating.restart()

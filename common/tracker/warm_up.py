@@ -19,11 +19,16 @@ from pathlib import Path
 from common import config
 from common.motion import load_motion
 from common.sim.rig import RigSettings, SyntheticRig
+from common.tracker.calibrating import Calibrating
+from common.tracker.calibration import CalibrationParams, CalibrationWindow, calibrate
 from common.tracker.factory import TrackerFactory
 from common.tracker.session import TrackingSession
 
 WARM_UP_SECONDS = 1.5     # of the default clip: the t0 alignment happens within it
 MIN_TRACKED = 5           # frames after t0 (the IMU variants' other code path)
+# The actor calibration at its smallest: two frames, one step, one LM iteration.
+_ONE_STEP = CalibrationParams(seconds=0.2, n_frames=2, min_frames=1, steps=(0.1,),
+                              max_moves=1, n_iter=1, min_visibility=0.0)
 
 
 @dataclass(frozen=True)
@@ -36,10 +41,13 @@ class WarmUpReport:
         return {"frames": self.frames, "states": self.states, "seconds": round(self.seconds, 2)}
 
 
-def warm_up(make: TrackerFactory, data: Path, seconds: float = WARM_UP_SECONDS) -> WarmUpReport:
+def warm_up(make: TrackerFactory, data: Path, seconds: float = WARM_UP_SECONDS,
+            calibrating: Calibrating | None = None) -> WarmUpReport:
     """Track ``seconds`` of the default clip (rendered with the tracker's own mesh, in
     a Kinect's intrinsics) through a throwaway tracker of ``make``; more frames, up to
-    twice as many, while fewer than MIN_TRACKED were tracked after t0."""
+    twice as many, while fewer than MIN_TRACKED were tracked after t0.  With
+    ``calibrating`` (a tracker that will calibrate its actor) a one-step actor
+    calibration on two of those frames compiles that stage's kernels too."""
     began = time.perf_counter()
     motion = load_motion(config.resolve_bvh(config.DEFAULT_CLIP, data))
     start = float(motion.times[0])
@@ -47,6 +55,7 @@ def warm_up(make: TrackerFactory, data: Path, seconds: float = WARM_UP_SECONDS) 
                        bvh_end=start + 2 * seconds, t0=0.0, settings=RigSettings(encoding="u16"))
     session = TrackingSession(make(rig.intr), "warm-up", clock=lambda: 0.0)
     states: Counter = Counter()
+    window = CalibrationWindow(_ONE_STEP)
     frames = int(seconds * rig.settings.fps)
     for k in range(2 * frames):
         if k >= frames and states["tracking"] >= MIN_TRACKED:
@@ -56,6 +65,12 @@ def warm_up(make: TrackerFactory, data: Path, seconds: float = WARM_UP_SECONDS) 
             session.on_imu(bundle)
         _, result = session.on_depth(depth)
         states[result.state] += 1
+        if calibrating is not None and result.trace.segmentation is not None:
+            seg = session.tracker.segmenter.with_attached(result.trace.segmentation)
+            window.offer(depth.t, seg, depth.image_u16(), depth.scale, result.params,
+                         result.visibility)
     session.imu_only(depth.t, depth.t)
     session.held(depth.t)
+    if calibrating is not None and window.frames:
+        calibrate(window.frames, calibrating.body, calibrating.template, rig.intr, _ONE_STEP)
     return WarmUpReport(sum(states.values()), dict(states), time.perf_counter() - began)
