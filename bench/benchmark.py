@@ -126,13 +126,15 @@ def main() -> None:
                     help="synthesise with this IMU heading drift (give its own --out)")
     ap.add_argument("--imu-mount", type=float, metavar="DEG",
                     help="synthesise with the IMUs mounted up to DEG off (give its own --out)")
+    ap.add_argument("--body", metavar="PRESET|k=v,...",
+                    help="synthesise the actor with this body shape (give its own --out)")
     ap.add_argument("--eval-option", action="append", default=[], metavar="OPT",
                     help="passed on to fusepose eval (repeatable), e.g. --eval-option=--drift-correction")
     args = ap.parse_args()
     out = Path(args.out)
     synth = [(f"--{k.replace('_', '-')}", str(v)) for k, v in
              (("depth_noise", args.depth_noise), ("imu_drift", args.imu_drift),
-              ("imu_mount", args.imu_mount)) if v is not None]
+              ("imu_mount", args.imu_mount), ("body", args.body)) if v is not None]
     recs = make_recordings(out, args.data, tuple(x for pair in synth for x in pair))
     if args.groups:
         for rec in recs:

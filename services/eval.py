@@ -21,7 +21,7 @@ from common.sensors import IMU_NAMES
 from common.skeleton import EVAL_JOINTS, Skeleton
 from common.tracker.database import DatabaseError, PoseDatabase
 from common.tracker.drift import DriftParams
-from common.tracker.calibration import BONES, bone_lengths
+from common.tracker.calibration import BONES, LIMB_BONES, bone_lengths
 from common.tracker.factory import (TrackerBuildError, TrackerFactory, calibrating_factory,
                                     template_actor, tracker_factory)
 from common.tracker.metrics import IN_VIEW_MIN, SequenceErrors, joint_errors
@@ -191,6 +191,7 @@ def _actor_scores(meta: dict, session, make, actor: str) -> dict:
     if "actor" in meta:
         err = np.abs(bone_lengths(used) - bone_lengths(Skeleton.from_meta(meta["actor"])))
         out["bone_error_mm"] = float(err.mean() * 1000)
+        out["limb_bone_error_mm"] = float(err[list(LIMB_BONES)].mean() * 1000)
         out["bone_errors_mm"] = {f"{a}-{b}": round(float(e) * 1000, 1)
                                  for (a, b), e in zip(BONES, err)}
     return out
@@ -292,7 +293,8 @@ def _actor_line(r: dict) -> str:
         return ""
     cal = r.get("calibration") or {}
     est = cal.get("estimate") or {}
-    bones = f"  bones {r['bone_error_mm']:.1f} mm" if "bone_error_mm" in r else ""
+    bones = (f"  bones {r['bone_error_mm']:.1f} mm (limbs {r['limb_bone_error_mm']:.1f})"
+             if "bone_error_mm" in r else "")
     return (f"  actor {r['actor']}{bones}" + (f" (calibration {cal['state']}, {est['frames']} "
             f"frames over {est['data_s']:.1f} s, {est['compute_s']:.1f} s compute)" if est
             else f" (calibration {cal['state']})" if cal else ""))

@@ -247,6 +247,17 @@ def test_info_queryable_answers_with_the_counters(stack):
     assert end["frames_tracked"] > s["frames_tracked"]
 
 
+def test_started_without_an_actor_it_calibrates_then_tracks_the_estimate(stack):
+    seen, poses = stack
+    assert seen["info_before"]["stats"]["state"] == "calibrating"
+    assert seen["info_before"]["config"]["actor"].startswith("estimate")
+    cal = seen["info"]["stats"]["calibration"]
+    assert cal["state"] == "done" and cal["estimate"]["frames"] >= 4, cal
+    assert seen["info"]["stats"]["actor_skeleton"] == cal["estimate"]["actor_skeleton"]
+    tracked = [m.state for _, m in poses.between(0.0) if m.state != "lost"]
+    assert tracked[0] == "init" and "tracking" in tracked   # the template's poses first
+
+
 def test_calibrate_queryable_reinitialises(stack):
     seen, _ = stack
     assert seen["calibrate"]["recalibrated"] is True

@@ -372,15 +372,19 @@ def test_calibration_requests_are_answered_once_the_main_loop_acted():
 
 # --- command line -------------------------------------------------------------------------------
 
-def test_actor_from_a_file_a_recording_or_the_default_clip(tmp_path, data, recording):
+def test_actor_from_a_file_a_recording_or_a_clip_and_none_without(tmp_path, data, recording):
     skeleton = load_motion(resolve_bvh(DEFAULT_CLIP, data)).skeleton
     path = tmp_path / "actor.json"
     path.write_text(json.dumps(skeleton.to_meta()))
     parser = cli._build_parser()
-    for argv in (["--actor", str(path)], ["--actor-from", str(recording)], []):
+    for argv in (["--actor", str(path)], ["--actor-from", str(recording)],
+                 ["--actor-clip", DEFAULT_CLIP]):
         args = parser.parse_args(["tracker", *argv])
         actor, _ = load_actor(args, data)
         np.testing.assert_allclose(actor.offsets, skeleton.offsets, atol=1e-6)
+    # no option: the tracker calibrates the actor from the sensors
+    assert load_actor(parser.parse_args(["tracker"]), data) == (
+        None, "estimate (calibrated from the sensors)")
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -40,6 +40,7 @@ class Calibrating:
         self._generation = 0
         self.result: CalibrationResult | None = None
         self.error: str | None = None
+        self.switched_t: float | None = None   # capture time of the last frame before the switch
         # (generation, factory, tracker, result) of a finished solve; factory None: it failed
         self._made: tuple | None = None
         self._begin()
@@ -58,7 +59,7 @@ class Calibrating:
         with self._lock:
             self._generation += 1
             self._made = None
-        self.error = None
+        self.error = self.switched_t = None
         self._begin()
 
     def step(self, tracker: Tracker, t: float, result: TrackResult, depth, scale: float
@@ -69,7 +70,7 @@ class Calibrating:
         if self.state == "collecting":
             self._collect(tracker, t, result, depth, scale)
         if self.state == "solving":
-            return self._take(tracker)
+            return self._take(tracker, t)
         return None
 
     def _collect(self, tracker, t, result, depth, scale) -> None:
@@ -103,7 +104,7 @@ class Calibrating:
             if generation == self._generation:
                 self._made = made
 
-    def _take(self, tracker: Tracker) -> Tracker | None:
+    def _take(self, tracker: Tracker, t: float) -> Tracker | None:
         with self._lock:
             made, self._made = self._made, None
         if made is None:
@@ -114,10 +115,11 @@ class Calibrating:
             return None
         new.adopt(tracker)
         self.factory, self.result, self.state = factory, outcome, "done"
+        self.switched_t = t
         return new
 
     def snapshot(self) -> dict:
         w = self.window
         return {"state": self.state, "frames": len(w.frames), "frames_wanted": self.params.n_frames,
-                "data_s": round(w.elapsed, 2), "error": self.error,
+                "data_s": round(w.elapsed, 2), "error": self.error, "switched_t": self.switched_t,
                 "estimate": None if self.result is None else self.result.to_info()}

@@ -50,6 +50,15 @@ _SCALED = {
     "spine": (("LowerBack", "Spine", "Spine1"), _ALL),
     "neck": (("Neck", "Neck1", "Head"), _ALL),
 }
+# From the mocap data (bench/derive_proportions.py): the cmu_mb subjects' geometric
+# mean of each ratio to the default clip's skeleton (the template the calibration
+# starts from), and the standard deviation of its logarithm (the prior's spread).
+TEMPLATE_RATIOS = (1.009, 0.951, 1.298, 1.068, 0.95, 0.956, 0.99, 0.978, 0.982, 1.0)
+PRIOR_SPREAD = (0.03, 0.039, 0.111, 0.034, 0.03, 0.043, 0.101, 0.054, 0.044, 0.15)
+_SPREAD = np.array(PRIOR_SPREAD)
+# The whole body's size and girth first: they change every silhouette, so a limb's
+# ratio searched before them would take up their misfit.
+_SEARCH_ORDER = (0, len(RATIOS) - 1, *range(1, len(RATIOS) - 1))
 _ALL_PARAMS = np.arange(N_PARAMS, dtype=np.int32)
 # The bones between evaluation joints: what a skeleton's proportions are scored on
 # (the rest offsets in between depend on a rig's conventions, these do not).
@@ -58,6 +67,12 @@ BONES = (("Hips", "Spine"), ("Spine", "Spine1"), ("Spine1", "Head"),
          ("Spine1", "RightArm"), ("RightArm", "RightForeArm"), ("RightForeArm", "RightHand"),
          ("Hips", "LeftUpLeg"), ("LeftUpLeg", "LeftLeg"), ("LeftLeg", "LeftFoot"),
          ("Hips", "RightUpLeg"), ("RightUpLeg", "RightLeg"), ("RightLeg", "RightFoot"))
+# The limbs' bones (upper and lower arms and legs): anatomical joints at both ends, so
+# their lengths mean the same on every rig; the others end at trunk joints whose
+# place inside the body is a rig's convention (docs/tracker_stages.md).
+LIMB_BONES = tuple(k for k, (a, b) in enumerate(BONES)
+                   if b in ("LeftForeArm", "LeftHand", "RightForeArm", "RightHand",
+                            "LeftLeg", "LeftFoot", "RightLeg", "RightFoot"))
 
 
 class CalibrationError(ValueError):
@@ -77,6 +92,11 @@ class CalibrationParams:
     n_iter: int = 3               # LM iterations of each frame's re-fit per trial
     depth_tau: float = 0.03       # m: a depth misfit beyond this costs a pixel in full
                                   #   (the sensor's noise at 3-4 m plus the mesh's misfit)
+    # The prior on the ratios (to the template): prior_weight/2 × Σ (ln r / PRIOR_SPREAD)².
+    # A ratio two standard deviations of the mocap subjects off the template must
+    # explain 0.2 % of the person's pixels in every frame; a split the data cannot see
+    # (the elbow along a straight arm) then stays the template's.
+    prior_weight: float = 0.001
     dense: DenseParams = field(default_factory=DenseParams)
 
     def __post_init__(self):
@@ -234,7 +254,8 @@ class _Trials:
             render_into(self.render, self.model.skin(x, self.verts), self.tris, self.intr)
             total += discrepancy(f.mask, z, self.render.depth, self.params.depth_tau)
             out.append(x)
-        return total / len(self.frames), out
+        z = np.log(ratios) / _SPREAD
+        return total / len(self.frames) + 0.5 * self.params.prior_weight * float(z @ z), out
 
 
 def calibrate(frames: list[CalibrationFrame], body: BodyModel, template: Skeleton,
@@ -252,7 +273,7 @@ def calibrate(frames: list[CalibrationFrame], body: BodyModel, template: Skeleto
     energy, poses = trial(ratios, poses)
     start = energy
     for step in params.steps:
-        for k in range(len(RATIOS)):
+        for k in _SEARCH_ORDER:
             for sign in (1.0, -1.0):
                 moved = False
                 for _ in range(params.max_moves):

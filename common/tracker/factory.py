@@ -11,12 +11,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from common.body import BodyError, BodyModel, FittedBody
 from common.camera import Intrinsics
 from common.config import DEFAULT_CLIP, DataError, resolve_bvh
 from common.skeleton import Skeleton
 from common.tracker.calibrating import Calibrating
-from common.tracker.calibration import CalibrationParams, CalibrationResult
+from common.tracker.calibration import (TEMPLATE_RATIOS, CalibrationParams, CalibrationResult,
+                                        actor_from_ratios)
 from common.tracker.database import ActorDatabase, DatabaseError, PoseDatabase
 from common.tracker.lookup import LookupStage
 from common.tracker.pipeline import Tracker, TrackerSettings
@@ -61,14 +64,20 @@ def tracker_factory(actor: Skeleton, db: PoseDatabase, variant: str | Variant, d
     return TrackerFactory(actor, fitted, adb, var, settings, index)
 
 
-def template_actor(data: Path) -> Skeleton:
-    """The actor a tracker starts on when it is given none: the skeleton of the embedded
-    default clip (``config.DEFAULT_CLIP``), which the actor calibration then adapts."""
+def default_clip_actor(data: Path) -> Skeleton:
+    """The skeleton of the embedded default clip (``config.DEFAULT_CLIP``)."""
     from common.motion import MotionError, load_motion
     try:
         return load_motion(resolve_bvh(DEFAULT_CLIP, data)).skeleton
     except (FileNotFoundError, MotionError, OSError) as exc:
         raise TrackerBuildError(f"template actor {DEFAULT_CLIP}: {exc}") from None
+
+
+def template_actor(data: Path) -> Skeleton:
+    """The actor a tracker starts on when it is given none, which the actor calibration
+    then adapts: the default clip's skeleton with the mocap subjects' mean proportions
+    (``calibration.TEMPLATE_RATIOS``)."""
+    return actor_from_ratios(default_clip_actor(data), np.array(TEMPLATE_RATIOS))
 
 
 def calibrating_factory(db: PoseDatabase, variant: str | Variant, data: Path,

@@ -1,0 +1,237 @@
+"""The actor calibration (common.tracker.calibration, calibrating): its pieces against
+slow references, and the whole of it on a synthetic recording of another actor."""
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from common import config
+from common.body import BodyError, BodyModel
+from common.body_shape import PRESETS
+from common.config import resolve_bvh
+from common.sim.synthesis import synthesize
+from common.skeleton import INDEX, Skeleton
+from common.tracker.calibration import (BONES, LIMB_BONES, RATIOS, CalibrationError,
+                                        CalibrationParams, CalibrationWindow, actor_from_ratios,
+                                        bone_lengths, discrepancy)
+from common.tracker.database import PoseDatabase
+from common.tracker.energy import PoseModel
+from common.tracker.factory import calibrating_factory, template_actor
+from common.tracker.live import LiveTracker
+from common.wire import schema
+from common.wire.recording import RecordingReader, read_messages
+from services.eval import track_recording
+
+
+@pytest.fixture(scope="module")
+def body():
+    return BodyModel.load("tracker", data=config.data_dir())
+
+
+@pytest.fixture(scope="module")
+def template():
+    return template_actor(config.data_dir())
+
+
+def test_unit_ratios_give_the_template(template):
+    same = actor_from_ratios(template, np.ones(len(RATIOS)))
+    np.testing.assert_array_equal(same.offsets, template.offsets)
+
+
+def test_each_ratio_scales_only_its_bones(template):
+    base = bone_lengths(template)
+    r = np.ones(len(RATIOS))
+    r[RATIOS.index("shank")] = 1.2
+    changed = bone_lengths(actor_from_ratios(template, r)) / base
+    for (a, b), k in zip(BONES, changed):
+        assert k == pytest.approx(1.2 if b in ("LeftFoot", "RightFoot") else 1.0)
+    r = np.ones(len(RATIOS))
+    r[RATIOS.index("height")] = 0.9
+    np.testing.assert_allclose(bone_lengths(actor_from_ratios(template, r)), 0.9 * base)
+
+
+def test_widths_scale_across_the_body_only(template):
+    r = np.ones(len(RATIOS))
+    r[RATIOS.index("hips")] = 1.5
+    out = actor_from_ratios(template, r).offsets
+    j = INDEX["LeftUpLeg"]
+    assert out[j, 0] == pytest.approx(1.5 * template.offsets[j, 0])
+    np.testing.assert_array_equal(out[j, 1:], template.offsets[j, 1:])
+
+
+def test_bone_lengths_match_a_manual_chain(template):
+    off = template.offsets
+    forearm = np.linalg.norm(off[INDEX["LeftHand"]])
+    hip_to_knee = np.linalg.norm(off[INDEX["LeftLeg"]])
+    got = dict(zip(BONES, bone_lengths(template)))
+    assert got[("LeftForeArm", "LeftHand")] == pytest.approx(forearm)
+    assert got[("LeftUpLeg", "LeftLeg")] == pytest.approx(hip_to_knee)
+    spine = off[INDEX["LowerBack"]] + off[INDEX["Spine"]]
+    assert got[("Hips", "Spine")] == pytest.approx(np.linalg.norm(spine))
+
+
+def test_girth_one_is_the_plain_fit_and_girth_keeps_the_joints(body, template):
+    plain, same = body.fit(template), body.fit(template, girth=1.0)
+    np.testing.assert_array_equal(plain.inv_bind_lin, same.inv_bind_lin)
+    np.testing.assert_array_equal(plain.inv_bind_off, same.inv_bind_off)
+    wide = body.fit(template, girth=1.2)
+    root, local = plain.bind_pose()
+    v1, v2 = plain.skin(root, local), wide.skin(root, local)
+    pos, _ = plain.fk(root, local)
+    # A forearm's vertices 1.2x as far from its bone axis, the joints unmoved.
+    a, b = pos[INDEX["LeftForeArm"]], pos[INDEX["LeftHand"]]
+    axis = (b - a) / np.linalg.norm(b - a)
+    part = body.parts["larm"]
+    part = part[body.w_idx[part, 0] == INDEX["LeftForeArm"]]
+
+    def radius(v):
+        d = v[part] - a
+        return np.linalg.norm(d - np.outer(d @ axis, axis), axis=1).mean()
+
+    assert radius(v2) / radius(v1) == pytest.approx(1.2, rel=0.03)
+    with pytest.raises(BodyError):
+        body.fit(template, girth=0.1)
+
+
+def test_refit_poses_as_a_fresh_model_would(body, template):
+    r = np.ones(len(RATIOS))
+    r[[RATIOS.index("thigh"), RATIOS.index("girth")]] = (1.15, 1.1)
+    other = body.fit(actor_from_ratios(template, r), girth=1.1)
+    first = body.fit(template)
+    kept = (first.actor.offsets.copy(), first.inv_bind_lin.copy(), first.inv_bind_off.copy())
+    model = PoseModel(first)
+    model.refit(other)
+    fresh = PoseModel(other)
+    x = np.zeros(42)
+    x[2], x[10] = 3.0, 0.4
+    np.testing.assert_allclose(model.skin(x), fresh.skin(x), atol=1e-12)
+    # ... and the fit the model was built on was not written through.
+    for before, now in zip(kept, (first.actor.offsets, first.inv_bind_lin, first.inv_bind_off)):
+        np.testing.assert_array_equal(before, now)
+
+
+def _discrepancy_slow(mask, z, model_z, tau):
+    cost = 0.0
+    for v in range(mask.shape[0]):
+        for u in range(mask.shape[1]):
+            seen, drawn = mask[v, u], model_z[v, u] > 0
+            if seen and drawn:
+                cost += min(1.0, ((model_z[v, u] - z[v, u]) / tau) ** 2)
+            elif seen or drawn:
+                cost += 1.0
+    return cost / mask.sum()
+
+
+def test_discrepancy_against_a_pixel_loop():
+    rng = np.random.default_rng(3)
+    mask = rng.random((24, 32)) < 0.4
+    z = np.where(mask, 2.0 + rng.normal(0, 0.02, mask.shape), 0.0)
+    model_z = np.where(rng.random(mask.shape) < 0.5, 2.0 + rng.normal(0, 0.05, mask.shape), 0.0)
+    assert discrepancy(mask, z, model_z, 0.03) == pytest.approx(
+        _discrepancy_slow(mask, z, model_z, 0.03))
+    assert discrepancy(mask, z, np.where(mask, z, 0.0), 0.03) == 0.0
+
+
+def test_window_keeps_spread_frames_of_the_whole_body():
+    p = CalibrationParams(seconds=1.0, n_frames=4, min_frames=2, give_up_s=2.0)
+    w = CalibrationWindow(p)
+
+    class Seg:
+        mask = np.zeros((2, 2), bool)
+        points = np.zeros((0, 3))
+        pixels = np.zeros(0, np.int32)
+
+    seen = {"larm": 1.0, "rarm": 1.0, "lleg": 1.0, "rleg": 1.0, "body": 1.0}
+    hidden = {**seen, "larm": 0.1}
+    kept = [w.offer(k / 30, Seg, np.zeros((2, 2), np.uint16), 0.001, np.zeros(42),
+                    hidden if 10 <= k < 20 else seen) for k in range(30)]
+    # every 1/4 s at most, never with the left arm hidden
+    assert [k for k, x in enumerate(kept) if x] == [0, 8, 20, 28]
+    assert w.ready and not w.failed
+    lost = CalibrationWindow(p)
+    for k in range(90):
+        lost.offer(k / 30, None, None, 0.001, None, {})
+    assert lost.failed and not lost.ready
+
+
+def test_bad_settings_are_refused():
+    for bad in ({"seconds": 0.0}, {"n_frames": 0}, {"steps": ()}, {"bounds": (1.1, 1.5)},
+                {"min_frames": 20}):
+        with pytest.raises(CalibrationError):
+            CalibrationParams(**bad)
+
+
+# ---------------------------------------------------------------- end to end
+DB_CLIPS = ["07_01", "07_02", "13_01", "13_07", "14_04", "06_01", "05_12", "10_01"]
+CLIP = "cmu_daz/13/13_09.bvh.gz"   # held out: drinking, frontal; forearms 31 % longer
+                                   # than the template's, thighs 8 % shorter
+
+
+@pytest.fixture(scope="module")
+def small_db():
+    return PoseDatabase.build(config.data_dir(), progress=False, clips=DB_CLIPS)
+
+
+@pytest.fixture(scope="module")
+def shaped(tmp_path_factory):
+    """A heavy and a slim actor of the same clip (the tracker's mesh is the average)."""
+    data, folder = config.data_dir(), tmp_path_factory.mktemp("cal")
+    out = {}
+    for preset in ("heavy", "slim"):
+        out[preset] = folder / f"{preset}.rec"
+        synthesize(resolve_bvh(CLIP, data), out[preset], data=data, seed=7, seconds=7.0,
+                   shape=PRESETS[preset], show_progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def estimated(small_db, shaped):
+    return {preset: track_recording(rec, small_db, "hdbi", config.data_dir(), actor="estimate")
+            for preset, rec in shaped.items()}
+
+
+def test_calibration_recovers_the_limbs_and_the_girth(shaped, estimated):
+    data = config.data_dir()
+    truth = bone_lengths(Skeleton.from_meta(RecordingReader(shaped["heavy"]).meta["actor"]))
+    limbs = list(LIMB_BONES)
+    template_err = np.abs(bone_lengths(template_actor(data)) - truth)[limbs].mean() * 1000
+    for preset, r in estimated.items():
+        est = r["calibration"]["estimate"]
+        print(f"\n[calibration] {preset}: limb bones {template_err:.1f} -> "
+              f"{r['limb_bone_error_mm']:.1f} mm (all {r['bone_error_mm']:.1f}), girth "
+              f"{est['girth']:.2f}, {est['frames']} frames over {est['data_s']:.1f} s, "
+              f"{est['compute_s']:.1f} s compute")
+        assert r["calibration"]["state"] == "done" and est["data_s"] <= 5.0
+        assert r["limb_bone_error_mm"] < 0.85 * template_err   # measured 0.65, 0.77
+        assert r["states"]["init"] < r["frames_total"]   # the estimate tracked after it
+    girth = {p: r["calibration"]["estimate"]["girth"] for p, r in estimated.items()}
+    assert girth["heavy"] > girth["slim"] + 0.05             # measured 0.98, 0.82
+
+
+def test_live_tracker_calibrates_on_a_thread_and_switches(small_db, shaped):
+    data = config.data_dir()
+    cal = calibrating_factory(small_db, "hdbi", data, background=True)
+    live = LiveTracker("trk", cal.factory, calibrating=cal)
+    assert live.info()["state"] == "calibrating"
+    messages = list(read_messages(shaped["heavy"]))
+    states = []
+    for _ in range(20):   # the recording again until the solve on its thread is taken
+        for key, t_recv, msg in messages:
+            if isinstance(msg, schema.ImuBundle):
+                live.on_imu(key, msg, t_recv)
+            elif isinstance(msg, schema.DepthFrame):
+                states.append(live.on_depth(key, msg, t_recv).state)
+        if cal.state in ("done", "failed"):
+            break
+        time.sleep(0.5)
+    info = json.loads(json.dumps(live.info()))
+    assert info["calibration"]["state"] == "done", info["calibration"]
+    assert info["state"] != "calibrating" and states[0] == "init"
+    estimate = info["calibration"]["estimate"]
+    assert info["actor_skeleton"] == estimate["actor_skeleton"]
+    assert info["girth"] == pytest.approx(estimate["girth"], abs=1e-4)
+    live.recalibrate()   # the calibrate queryable: collecting again, the estimate tracking
+    assert live.info()["state"] == "calibrating" and cal.state == "collecting"
