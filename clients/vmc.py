@@ -38,8 +38,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
-import socket
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -50,6 +48,8 @@ from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message import OscMessage
 from pythonosc.osc_message_builder import OscMessageBuilder
 
+from clients.udp_bridge import (BridgeError, RateCap, TrackerFollower, UdpSender, height_arg,
+                                open_udp, port_arg, positive_arg)
 from common import quat
 from common.net.service import RateMeter, Service, ServiceStopped
 from common.net.transport import TransportError, add_zenoh_args, check_name, config_from_args
@@ -64,7 +64,6 @@ DEFAULT_CAMERA_HEIGHT = 1.0    # metres above the floor
 MAX_DATAGRAM = 1400            # bytes: an Ethernet frame less IP/UDP headers, no fragments
 POSE_INBOX = 8                 # poses queued between zenoh and the sender
 HEARTBEAT_S = 1.0              # no pose this long: an "OK 0" + time heartbeat
-SWITCH_AFTER_S = 1.0           # following any tracker: switch when the followed one went quiet
 EXIT_USAGE = 2
 
 # (Unity bone, tracker joint, Unity parent); parents first.
@@ -205,22 +204,6 @@ def pack(messages: Sequence[OscMessage], max_bytes: int = MAX_DATAGRAM) -> list[
     return datagrams
 
 
-class RateCap:
-    """Admits events at most ``hz`` per second on average (None: every one)."""
-
-    def __init__(self, hz: float | None):
-        self.period = 0.0 if hz is None else 1.0 / hz
-        self._due = -math.inf
-
-    def admit(self, now: float) -> bool:
-        # Slots one period apart; half a period early still counts (arrival jitter),
-        # and after a pause the slots restart from now.
-        if now < self._due - 0.5 * self.period:
-            return False
-        self._due = max(self._due, now - self.period) + self.period
-        return True
-
-
 # --- the bridge (no zenoh inside) ---------------------------------------------------------
 
 class VmcBridge:
@@ -232,27 +215,27 @@ class VmcBridge:
     def __init__(self, send: Callable[[bytes], object], *, tracker: str = "*",
                  rate: float | None = None, camera_height: float = DEFAULT_CAMERA_HEIGHT,
                  clock: Callable[[], float] = time.monotonic):
-        self._send = send
-        self._any = tracker == "*"
-        self.tracker = None if self._any else tracker
+        self._out = UdpSender(send, "VMC receiver", log)
+        self._follower = TrackerFollower(tracker, log)
         self.camera_height = camera_height
         self._cap = RateCap(rate)
         self._clock = clock
         self._start = clock()
-        self._heard = -math.inf          # last pose of the followed tracker
         self.calibration = UNCALIBRATED
         self.state: str | None = None
-        self.counts = {"poses_in": 0, "frames_sent": 0, "datagrams_sent": 0, "send_errors": 0,
-                       "skipped_rate": 0, "other_tracker": 0, "unusable": 0, "heartbeats": 0}
-        self.last_error: str | None = None
-        self._failing = False
+        self.counts = {"poses_in": 0, "frames_sent": 0, "skipped_rate": 0, "other_tracker": 0,
+                       "unusable": 0, "heartbeats": 0}
         self._frames = RateMeter()
+
+    @property
+    def tracker(self) -> str | None:
+        return self._follower.tracker
 
     def on_pose(self, msg: schema.PoseMessage) -> bool:
         """Send one pose as a VMC frame; False when skipped (rate cap, other tracker, bad)."""
         now = self._clock()
         self.counts["poses_in"] += 1
-        if not self._follows(msg.source, now):
+        if not self._follower.follows(msg.source, now):
             self.counts["other_tracker"] += 1
             return False
         if not self._cap.admit(now):
@@ -277,83 +260,18 @@ class VmcBridge:
         self.counts["heartbeats"] += 1
         self._send_all(status_messages((0, self.calibration, 0, 0), self._clock() - self._start))
 
-    def _follows(self, source: str, now: float) -> bool:
-        if self._any and source != self.tracker and now - self._heard > SWITCH_AFTER_S:
-            if self.tracker is not None:
-                log.info("tracker %s went quiet; following %s", self.tracker, source)
-            self.tracker = source
-        if source != self.tracker:
-            return False
-        self._heard = now
-        return True
-
     def _send_all(self, messages: list[OscMessage]) -> None:
-        for datagram in pack(messages):
-            try:
-                self._send(datagram)
-            except OSError as exc:
-                self.counts["send_errors"] += 1
-                self.last_error = f"{type(exc).__name__}: {exc.strerror or exc}"
-                if not self._failing:
-                    log.warning("cannot send to the VMC receiver (%s); going on", self.last_error)
-                self._failing = True
-                continue
-            self.counts["datagrams_sent"] += 1
-            if self._failing:
-                log.info("sending to the VMC receiver again")
-            self._failing = False
+        self._out.send_all(pack(messages))
 
     def stats(self) -> dict:
         """For the info reply (a zenoh thread: plain reads only)."""
-        return {**self.counts, "frame_rate_hz": round(self._frames.rate(), 3),
-                "tracker": self.tracker, "state": self.state, "calibration": self.calibration,
-                "last_send_error": self.last_error}
+        return {**self.counts, "datagrams_sent": self._out.sent, "send_errors": self._out.errors,
+                "frame_rate_hz": round(self._frames.rate(), 3), "tracker": self.tracker,
+                "state": self.state, "calibration": self.calibration,
+                "last_send_error": self._out.last_error}
 
 
 # --- the command ------------------------------------------------------------------------------
-
-def open_udp(host: str, port: int) -> socket.socket:
-    """A UDP socket connected to host:port (connected, so ICMP errors surface on send)."""
-    try:
-        family, kind, proto, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)[0]
-    except socket.gaierror as exc:
-        raise VmcError(f"--host {host}: cannot resolve ({exc.strerror})") from None
-    sock = socket.socket(family, kind, proto)
-    try:
-        sock.connect(address)
-    except OSError as exc:
-        sock.close()
-        raise VmcError(f"cannot send to {host}:{port}: {exc.strerror or exc}") from None
-    return sock
-
-
-def _port(text: str) -> int:
-    try:
-        port = int(text)
-    except ValueError:
-        port = -1
-    if not 1 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"a UDP port is 1..65535, got {text!r}")
-    return port
-
-
-def _finite(text: str, what: str, ok=lambda value: True) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and ok(value)):
-        raise argparse.ArgumentTypeError(f"need {what}, got {text!r}")
-    return value
-
-
-def _positive(text: str) -> float:
-    return _finite(text, "a number > 0", lambda value: value > 0)
-
-
-def _height(text: str) -> float:
-    return _finite(text, "a height in metres")
-
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
@@ -363,13 +281,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     "Godot, VMC4B, VSeeFace.")
     p.add_argument("--host", default=DEFAULT_HOST,
                    help=f"receiver's address (default: {DEFAULT_HOST})")
-    p.add_argument("--port", type=_port, default=DEFAULT_PORT,
+    p.add_argument("--port", type=port_arg, default=DEFAULT_PORT,
                    help=f"receiver's UDP port (default: {DEFAULT_PORT})")
     p.add_argument("--tracker", default="*",
                    help="tracker to follow (default: any; the first heard until it goes quiet)")
-    p.add_argument("--rate", type=_positive, metavar="HZ",
+    p.add_argument("--rate", type=positive_arg, metavar="HZ",
                    help="send at most HZ frames per second (default: every pose)")
-    p.add_argument("--camera-height", type=_height, default=DEFAULT_CAMERA_HEIGHT, metavar="M",
+    p.add_argument("--camera-height", type=height_arg, default=DEFAULT_CAMERA_HEIGHT, metavar="M",
                    help="depth camera's height above the floor, metres: the avatar's floor "
                         f"(default: {DEFAULT_CAMERA_HEIGHT})")
     p.add_argument("--name", default=DEFAULT_NAME,
@@ -397,7 +315,7 @@ def main(args: argparse.Namespace) -> int:
         tracker = args.tracker if args.tracker == "*" else check_name("--tracker", args.tracker)
         zconfig = config_from_args(args)
         sock = open_udp(args.host, args.port)
-    except (VmcError, TransportError) as exc:
+    except (BridgeError, TransportError) as exc:
         print(f"fusepose vmc: {exc}", file=sys.stderr)
         return EXIT_USAGE
     bridge = VmcBridge(sock.send, tracker=tracker, rate=args.rate,

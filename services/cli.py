@@ -13,6 +13,7 @@ COMMAND_MODULES = {
     "demo": "services.demo", "db": "services.db", "eval": "services.eval",
     "gateway": "services.gateway", "router": "services.router", "tracker": "services.tracker",
     "vmc": "clients.vmc",
+    "osc": "clients.osc_trackers",
     "view": "clients.viewer.server",
     "record": "clients.recorder",
     "export": "clients.export",

@@ -21,12 +21,12 @@ def tracker_kernels_compiled():
     a fresh checkout (empty numba cache) takes longer than a test's hang bound; the
     services then load the compiled kernels from numba's on-disk cache."""
     from common import config
-    from common.motion import load_motion
     from common.tracker.database import PoseDatabase
-    from common.tracker.factory import tracker_factory
+    from common.tracker.factory import calibrating_factory
     from common.tracker.warm_up import warm_up
 
     data = config.data_dir()
     db = PoseDatabase.build(data, clips=["07_01"], progress=False)
-    actor = load_motion(config.resolve_bvh(config.DEFAULT_CLIP, data)).skeleton
-    warm_up(tracker_factory(actor, db, "hdbi", data), data)
+    # A tracker given no actor calibrates one: its warm-up compiles that stage too.
+    calibrating = calibrating_factory(db, "hdbi", data)
+    warm_up(calibrating.factory, data, calibrating=calibrating)

@@ -7,6 +7,9 @@ import sys
 import threading
 import time
 
+from pythonosc.dispatcher import Dispatcher
+from pythonosc.osc_server import BlockingOSCUDPServer
+
 from common.wire import schema
 
 
@@ -110,3 +113,31 @@ class ScriptChild:
             reader.join(self.bound)
         self.proc.stdout.close()
         self.proc.stderr.close()
+
+
+class OscReceiver:
+    """python-osc's UDP server on 127.0.0.1 in a thread, recording every message in order."""
+
+    def __init__(self, port: int = 0):
+        self.messages: list[tuple[float, str, list]] = []
+        self._lock = threading.Lock()
+        dispatcher = Dispatcher()
+        dispatcher.set_default_handler(self._on_message)
+        self.server = BlockingOSCUDPServer(("127.0.0.1", port), dispatcher)
+        self.port = self.server.server_address[1]
+        self._thread = threading.Thread(target=self.server.serve_forever, args=(0.05,),
+                                        daemon=True)
+        self._thread.start()
+
+    def _on_message(self, address, *args):
+        with self._lock:
+            self.messages.append((time.monotonic(), address, list(args)))
+
+    def got(self, address: str) -> list:
+        with self._lock:
+            return [m for m in self.messages if m[1] == address]
+
+    def close(self):
+        self.server.shutdown()
+        self.server.server_close()
+        self._thread.join(5.0)

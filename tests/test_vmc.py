@@ -3,22 +3,20 @@ received by python-osc from a real replay -> tracker stack over zenoh."""
 from __future__ import annotations
 
 import socket
-import threading
 import time
 
 import numpy as np
 import pytest
-from pythonosc.dispatcher import Dispatcher
 from pythonosc.osc_bundle import OscBundle
-from pythonosc.osc_server import BlockingOSCUDPServer
 from scipy.spatial.transform import Rotation
 
-from clients import vmc
+from clients import udp_bridge, vmc
 from common import config, quat
 from common.config import resolve_bvh
 from common.motion import load_motion
 from common.skeleton import DOF_AXIS, DOF_NAMES, INDEX, JOINTS, PARENTS, fk_reference
 from common.wire import schema
+from helpers import OscReceiver as Receiver
 from stack import HANG_BOUND_S, TRACKER, wait_until
 
 S = np.diag([-1.0, 1.0, 1.0])
@@ -222,7 +220,7 @@ def test_ok_follows_the_tracker_state():
 
 def test_the_rate_cap_keeps_the_average_and_passes_everything_without_a_cap():
     def admitted(hz, times):
-        cap = vmc.RateCap(hz)
+        cap = udp_bridge.RateCap(hz)
         return sum(cap.admit(t) for t in times)
 
     steady = np.arange(90) / 30.0                      # 3 s at 30 Hz
@@ -250,7 +248,7 @@ def test_the_bridge_counts_failed_sends_goes_on_and_follows_one_tracker(motion):
 
     bridge = vmc.VmcBridge(send, clock=lambda: now[0])
     assert bridge.on_pose(pose_message(motion))           # converted, but nobody listens
-    assert bridge.counts["send_errors"] >= 2 and not sent
+    assert bridge.stats()["send_errors"] >= 2 and not sent
     now[0] = 0.2
     assert not bridge.on_pose(pose_message(motion, source="other"))
     assert bridge.on_pose(pose_message(motion, state="lost"))
@@ -266,34 +264,6 @@ def test_the_bridge_counts_failed_sends_goes_on_and_follows_one_tracker(motion):
 
 
 # --- end to end: replay -> tracker -> fusepose vmc -> python-osc ------------------------------
-
-class Receiver:
-    """python-osc's UDP server on 127.0.0.1 in a thread, recording every message in order."""
-
-    def __init__(self, port: int = 0):
-        self.messages: list[tuple[float, str, list]] = []
-        self._lock = threading.Lock()
-        dispatcher = Dispatcher()
-        dispatcher.set_default_handler(self._on_message)
-        self.server = BlockingOSCUDPServer(("127.0.0.1", port), dispatcher)
-        self.port = self.server.server_address[1]
-        self._thread = threading.Thread(target=self.server.serve_forever, args=(0.05,),
-                                        daemon=True)
-        self._thread.start()
-
-    def _on_message(self, address, *args):
-        with self._lock:
-            self.messages.append((time.monotonic(), address, list(args)))
-
-    def got(self, address: str) -> list:
-        with self._lock:
-            return [m for m in self.messages if m[1] == address]
-
-    def close(self):
-        self.server.shutdown()
-        self.server.server_close()
-        self._thread.join(5.0)
-
 
 def frames_of(messages):
     """Root/Pos + the Bone/Pos messages after it, per frame."""

@@ -1,0 +1,130 @@
+"""What the pose-to-UDP bridges share (``fusepose vmc``, ``fusepose osc``).
+
+Both follow one tracker's poses, may cap their rate, and send datagrams to a
+receiver that may not be listening: a failed send is counted and logged once
+per outage, never fatal.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import socket
+from collections.abc import Callable, Iterable
+
+SWITCH_AFTER_S = 1.0   # following any tracker: switch when the followed one went quiet
+
+
+class BridgeError(ValueError):
+    """Bad bridge options (receiver address, port)."""
+
+
+class RateCap:
+    """Admits events at most ``hz`` per second on average (None: every one)."""
+
+    def __init__(self, hz: float | None):
+        self.period = 0.0 if hz is None else 1.0 / hz
+        self._due = -math.inf
+
+    def admit(self, now: float) -> bool:
+        # Slots one period apart; half a period early still counts (arrival jitter),
+        # and after a pause the slots restart from now.
+        if now < self._due - 0.5 * self.period:
+            return False
+        self._due = max(self._due, now - self.period) + self.period
+        return True
+
+
+class TrackerFollower:
+    """Whose poses a bridge uses: ``tracker``, or with "*" the first one heard, until
+    it has been quiet for SWITCH_AFTER_S."""
+
+    def __init__(self, tracker: str, log: logging.Logger):
+        self._any = tracker == "*"
+        self.tracker = None if self._any else tracker
+        self._heard = -math.inf
+        self._log = log
+
+    def follows(self, source: str, now: float) -> bool:
+        if self._any and source != self.tracker and now - self._heard > SWITCH_AFTER_S:
+            if self.tracker is not None:
+                self._log.info("tracker %s went quiet; following %s", self.tracker, source)
+            self.tracker = source
+        if source != self.tracker:
+            return False
+        self._heard = now
+        return True
+
+
+class UdpSender:
+    """Datagrams out through ``send``; failures (no receiver: ICMP port unreachable
+    comes back as ConnectionRefusedError) counted, the next datagram sent as usual."""
+
+    def __init__(self, send: Callable[[bytes], object], receiver: str, log: logging.Logger):
+        self._send = send
+        self._receiver = receiver
+        self._log = log
+        self.sent = 0
+        self.errors = 0
+        self.last_error: str | None = None
+        self._failing = False
+
+    def send_all(self, datagrams: Iterable[bytes]) -> None:
+        for datagram in datagrams:
+            try:
+                self._send(datagram)
+            except OSError as exc:
+                self.errors += 1
+                self.last_error = f"{type(exc).__name__}: {exc.strerror or exc}"
+                if not self._failing:
+                    self._log.warning("cannot send to the %s (%s); going on", self._receiver,
+                                      self.last_error)
+                self._failing = True
+                continue
+            self.sent += 1
+            if self._failing:
+                self._log.info("sending to the %s again", self._receiver)
+            self._failing = False
+
+
+def open_udp(host: str, port: int) -> socket.socket:
+    """A UDP socket connected to host:port (connected, so ICMP errors surface on send)."""
+    try:
+        family, kind, proto, _, address = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)[0]
+    except socket.gaierror as exc:
+        raise BridgeError(f"--host {host}: cannot resolve ({exc.strerror})") from None
+    sock = socket.socket(family, kind, proto)
+    try:
+        sock.connect(address)
+    except OSError as exc:
+        sock.close()
+        raise BridgeError(f"cannot send to {host}:{port}: {exc.strerror or exc}") from None
+    return sock
+
+
+def port_arg(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 1 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"a UDP port is 1..65535, got {text!r}")
+    return port
+
+
+def _finite(text: str, what: str, ok=lambda value: True) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and ok(value)):
+        raise argparse.ArgumentTypeError(f"need {what}, got {text!r}")
+    return value
+
+
+def positive_arg(text: str) -> float:
+    return _finite(text, "a number > 0", lambda value: value > 0)
+
+
+def height_arg(text: str) -> float:
+    return _finite(text, "a height in metres")
