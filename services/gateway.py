@@ -33,7 +33,7 @@ from common.sources import (DeviceLost, Outgoing, Source, SourceError, SourceExh
 log = logging.getLogger("fusepose.gateway")
 
 DEPTH_SOURCES = ("synthetic", "replay", "realsense", "openni")
-IMU_SOURCES = ("synthetic", "replay", "xsens", "serial")
+IMU_SOURCES = ("synthetic", "replay", "xsens", "serial", "slimevr")
 DEFAULT_SEED = 0
 BACKOFF_FIRST_S = 0.1   # first retry after a device was lost
 BACKOFF_MAX_S = 1.0     # retries double up to this interval
@@ -57,7 +57,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="image size (default: 320x240 synthetic, 640x480 cameras)")
     g.add_argument("--device", help="realsense: serial number; openni: device URI "
                                     "(default: the first camera found)")
-    imu = sub.add_parser("imu", help="IMU gateway (synthetic, replay, xsens, serial)")
+    imu = sub.add_parser("imu", help="IMU gateway (synthetic, replay, xsens, serial, slimevr)")
     imu.add_argument("--source", choices=IMU_SOURCES, default="synthetic")
     _add_common(imu, "body0")
     g = imu.add_argument_group("IMU devices")
@@ -69,6 +69,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "that order); serial: the line's sensor id (default: the names)")
     g.add_argument("--map-file", metavar="JSON", help='the map as a JSON object {"1": "root", ...}')
     g.add_argument("--rate", type=float, default=100.0, help="synthetic IMU rate in Hz (default: 100)")
+    g = imu.add_argument_group("slimevr")
+    g.add_argument("--udp-port", type=int, default=6969,
+                   help="UDP port the SlimeVR trackers send to (default: 6969, the SlimeVR "
+                        "server's; stop that server, or move one of the two)")
+    g.add_argument("--udp-host", default="0.0.0.0",
+                   help="address to listen on (default: every interface)")
+    g.add_argument("--assign", metavar="KEY=NAME", action="append", default=[],
+                   help="a tracker's sensor -> IMU name, overriding the body position it "
+                        "announces; KEY: a body position (hip, waist, left_lower_leg, ... or "
+                        "its id), a MAC, or MAC/sensor id; repeatable")
     g.add_argument("--drop-sensor", metavar="NAME", action="append", default=[],
                    choices=IMU_NAMES, help="report this IMU as failed (ok false), as a device "
                                            "reports a dead sensor; repeatable (fault tests)")
@@ -163,6 +173,13 @@ def imu_source(args) -> Source:
         except SensorModelError as exc:
             raise SourceError(f"--rate: {exc}") from None
         return imu.SyntheticImu(_rig(args, RigSettings(imu_sensor=args.sensor or "body0"), params))
+    if args.source == "slimevr":
+        from common.sources.slimevr_imu import SlimeVrImu, parse_assign
+        if not 0 <= args.udp_port <= 65535:
+            raise SourceError(f"--udp-port {args.udp_port}: a UDP port is 0..65535")
+        return SlimeVrImu(host=args.udp_host, port=args.udp_port,
+                          assign=parse_assign(args.assign), sensor=args.sensor or "body0",
+                          latency_s=args.latency_ms / 1e3)
     if not args.port:
         raise SourceError(f"--source {args.source} needs --port DEV (e.g. /dev/ttyUSB0)")
     xs = args.source == "xsens"
