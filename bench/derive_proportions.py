@@ -24,7 +24,7 @@ from common import config
 from common.bvh import load_bvh
 from common.motion import motion_from_bvh
 from common.skeleton import INDEX, PARENTS, fk_reference
-from common.tracker.calibration import _SCALED, RATIOS
+from common.tracker.calibration import SCALED, RATIOS
 from common.tracker.factory import default_clip_actor
 
 MIN_SPREAD = 0.03   # seven subjects do not pin a spread below this
@@ -42,7 +42,7 @@ def ratios(offsets: np.ndarray, base: np.ndarray) -> np.ndarray:
     h = height(offsets) / height(base)
     out = [h]
     for name in RATIOS[1:-1]:
-        joints, axes = _SCALED[name]
+        joints, axes = SCALED[name]
         a = sum(np.linalg.norm(offsets[INDEX[j], list(axes)]) for j in joints)
         b = sum(np.linalg.norm(base[INDEX[j], list(axes)]) for j in joints)
         out.append(a / b / h)

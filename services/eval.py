@@ -142,7 +142,9 @@ def track_recording(path: Path, db: PoseDatabase, variant: str, data: Path,
             # Written at the end, so the meta holds the actor the calibration estimated.
             _write_poses(poses_out, reader.meta, path, source, variant,
                          _tracker_meta(session, make, variant, actor), records)
-    scores = _score(path, variant, tracked, truth, pipeline_s, counters)
+    # The calibration's solve ran in line here; live it has a thread of its own.
+    solve_s = calibrating.solve_s if calibrating is not None else 0.0
+    scores = _score(path, variant, tracked, truth, pipeline_s - solve_s, counters)
     return {**scores, **_actor_scores(reader.meta, session, make, actor)}
 
 

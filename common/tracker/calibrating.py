@@ -13,6 +13,7 @@ queryable) begins again; a solve still running then is dropped.
 from __future__ import annotations
 
 import threading
+import time
 from typing import Callable
 
 from common.body import BodyModel
@@ -22,16 +23,17 @@ from common.tracker.calibration import (CalibrationParams, CalibrationResult, Ca
                                         calibrate)
 from common.tracker.pipeline import Tracker, TrackResult
 
-STATES = ("collecting", "solving", "done", "failed")
-
 # (estimate) -> a factory of trackers for it: intrinsics -> Tracker
 Rebuild = Callable[[CalibrationResult], Callable[[Intrinsics], Tracker]]
 
 
 class Calibrating:
-    def __init__(self, body: BodyModel, template: Skeleton, factory: Callable[[Intrinsics], Tracker],
-                 rebuild: Rebuild, params: CalibrationParams = CalibrationParams(),
-                 background: bool = False):
+    """States: collecting, solving, done (the estimate tracks), failed (the template
+    stays; ``error`` says why)."""
+
+    def __init__(self, body: BodyModel, template: Skeleton,
+                 factory: Callable[[Intrinsics], Tracker], rebuild: Rebuild,
+                 params: CalibrationParams = CalibrationParams(), background: bool = False):
         self.body, self.template, self.params = body, template, params
         self.factory = factory          # trackers of the current actor: template, then estimate
         self._rebuild = rebuild
@@ -41,6 +43,7 @@ class Calibrating:
         self.result: CalibrationResult | None = None
         self.error: str | None = None
         self.switched_t: float | None = None   # capture time of the last frame before the switch
+        self.solve_s = 0.0                     # wall time of the solves and rebuilds so far
         # (generation, factory, tracker, result) of a finished solve; factory None: it failed
         self._made: tuple | None = None
         self._begin()
@@ -82,7 +85,8 @@ class Calibrating:
                           result.visibility)
         if self.window.ready:
             self.state = "solving"
-            frames, intr, generation = self.window.frames, tracker.vis_model.intr, self._generation
+            frames, intr, generation = (self.window.frames, tracker.vis_model.intr,
+                                        self._generation)
             if self._background:
                 threading.Thread(target=self._solve, args=(frames, intr, generation),
                                  name="actor-calibration", daemon=True).start()
@@ -94,6 +98,7 @@ class Calibrating:
                           f"{self.window.elapsed:.0f} s; tracking on the template actor")
 
     def _solve(self, frames, intr: Intrinsics, generation: int) -> None:
+        began = time.perf_counter()
         try:
             result = calibrate(frames, self.body, self.template, intr, self.params)
             factory = self._rebuild(result)
@@ -101,6 +106,7 @@ class Calibrating:
         except Exception as exc:  # noqa: BLE001 - a failed solve leaves the template tracking
             made = (generation, None, None, f"{type(exc).__name__}: {exc}")
         with self._lock:
+            self.solve_s += time.perf_counter() - began
             if generation == self._generation:
                 self._made = made
 
@@ -113,6 +119,8 @@ class Calibrating:
         if new is None:
             self.state, self.error = "failed", f"calibration failed: {outcome}"
             return None
+        if new.vis_model.intr != tracker.vis_model.intr:   # the camera changed meanwhile
+            new = factory(tracker.vis_model.intr)
         new.adopt(tracker)
         self.factory, self.result, self.state = factory, outcome, "done"
         self.switched_t = t

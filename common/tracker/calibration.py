@@ -1,23 +1,24 @@
 """Actor calibration: the person's skeleton and girth from the first seconds of depth.
 
-The tracker starts on a template actor (the default clip's skeleton) and the
-average body mesh.  While it tracks, :class:`CalibrationWindow` keeps a few
-frames spread over the first ``seconds`` in which every body part is seen,
-each with the pose tracked there.  :func:`calibrate` then searches the actor's
-proportions for the lowest mean dense energy (``common.tracker.dense``) over
-those frames, every frame's pose re-fitted for each trial: a longer arm pokes
-out of the silhouette and misses the observed surface, a shorter one leaves
-the pixels of its hand unexplained.  The proportions are ratios to the
+The tracker starts on a template actor (the default clip's skeleton with the
+mocap subjects' mean proportions, :data:`TEMPLATE_RATIOS`) and the average
+body mesh.  While it tracks, :class:`CalibrationWindow` keeps a few frames
+spread over the first ``seconds`` in which every body part is seen, each with
+the pose tracked there.  :func:`calibrate` then searches ten ratios to the
 template (:data:`RATIOS`: overall height, upper arm, forearm, thigh, shank,
 shoulder and hip width, spine, neck and head, each left and right alike, and
-the girth of ``BodyModel.fit``).  The IMUs say nothing of a bone's length, so
-their term is off here.
+the girth of ``BodyModel.fit``).  A trial's score: every frame's pose
+re-fitted on the trial's body (the dense stage's solver), that body rendered,
+and the :func:`discrepancy` of the rendering from the observed person, averaged
+over the frames, plus a prior from the subjects' spread of each ratio
+(:data:`PRIOR_SPREAD`).  A longer arm pokes out of the silhouette, a shorter
+one leaves the pixels of its hand unexplained.  The IMUs say nothing of a
+bone's length, so their term is off here.
 
 The search is a compass search (each ratio in turn up and down by a step,
-kept when the energy falls, the step halved each round): the energy
-re-associates its rows every iteration, so it is only piecewise smooth in the
-ratios and finite differences of it would be noise.  See docs/tracker_stages.md,
-"Actor calibration".
+kept when the score falls, the step halved each round): the re-fits and the
+pixel counts make the score piecewise constant at the scale of finite
+differences.  See docs/tracker_stages.md, "Actor calibration".
 """
 from __future__ import annotations
 
@@ -40,7 +41,7 @@ RATIOS = ("height", "upper_arm", "forearm", "thigh", "shank", "shoulders", "hips
 _ALL = (0, 1, 2)
 # Each length ratio: the joints whose rest offsets it scales, and along which axes
 # (the widths only across the body: the hips' drop and the clavicles' rise stay).
-_SCALED = {
+SCALED = {
     "upper_arm": (("LeftForeArm", "RightForeArm"), _ALL),
     "forearm": (("LeftHand", "RightHand"), _ALL),
     "thigh": (("LeftLeg", "RightLeg"), _ALL),
@@ -121,7 +122,7 @@ def actor_from_ratios(template: Skeleton, ratios: np.ndarray) -> Skeleton:
     r = np.asarray(ratios, dtype=np.float64)
     offsets = np.array(template.offsets, dtype=np.float64) * r[0]
     for k, name in enumerate(RATIOS[1:-1], start=1):
-        joints, axes = _SCALED[name]
+        joints, axes = SCALED[name]
         for j in joints:
             offsets[INDEX[j], list(axes)] *= r[k]
     return Skeleton(offsets=offsets)
@@ -196,17 +197,17 @@ class CalibrationResult:
     actor: Skeleton
     girth: float
     ratios: dict            # RATIOS -> ratio to the template
-    energy_start: float     # mean discrepancy over the frames, template actor
-    energy: float           # ... estimated actor
+    score_start: float      # mean discrepancy (and prior) over the frames, the template
+    score: float            # ... the estimate
     frames: int
     data_s: float           # the span of data the frames came from
-    trials: int             # energy evaluations of the search
+    trials: int             # scores evaluated by the search
     compute_s: float
 
     def to_info(self) -> dict:
         return {"actor_skeleton": self.actor.to_meta(), "girth": round(self.girth, 4),
                 "ratios": {k: round(v, 4) for k, v in self.ratios.items()},
-                "energy_start": round(self.energy_start, 5), "energy": round(self.energy, 5),
+                "score_start": round(self.score_start, 5), "score": round(self.score, 5),
                 "frames": self.frames, "data_s": round(self.data_s, 2), "trials": self.trials,
                 "compute_s": round(self.compute_s, 2)}
 
@@ -266,12 +267,23 @@ def calibrate(frames: list[CalibrationFrame], body: BodyModel, template: Skeleto
         raise CalibrationError("no frames to calibrate from")
     began = time.perf_counter()
     trial = _Trials(frames, body, template, intr, params)
-    lo, hi = params.bounds
     ratios = np.ones(len(RATIOS))
     # Two re-fits on the template first: the poses settle before ratios are compared.
     _, poses = trial(ratios, [f.params for f in frames])
-    energy, poses = trial(ratios, poses)
-    start = energy
+    start, poses = trial(ratios, poses)
+    ratios, score = _compass_search(trial, ratios, start, poses, params)
+    return CalibrationResult(
+        actor=actor_from_ratios(template, ratios), girth=float(ratios[-1]),
+        ratios=dict(zip(RATIOS, ratios.tolist())), score_start=float(start),
+        score=float(score), frames=len(frames), data_s=frames[-1].t - frames[0].t,
+        trials=trial.count, compute_s=time.perf_counter() - began)
+
+
+def _compass_search(trial: _Trials, ratios: np.ndarray, score: float, poses: list,
+                    params: CalibrationParams) -> tuple[np.ndarray, float]:
+    """Each ratio in turn (``_SEARCH_ORDER``) up, else down, by a step while the score
+    falls (up to ``max_moves`` steps), for each step of ``params.steps``."""
+    lo, hi = params.bounds
     for step in params.steps:
         for k in _SEARCH_ORDER:
             for sign in (1.0, -1.0):
@@ -281,14 +293,10 @@ def calibrate(frames: list[CalibrationFrame], body: BodyModel, template: Skeleto
                     cand[k] = min(hi, max(lo, cand[k] * (1.0 + sign * step)))
                     if cand[k] == ratios[k]:
                         break
-                    e, p = trial(cand, poses)
-                    if not e < energy:
+                    s, p = trial(cand, poses)
+                    if not s < score:
                         break
-                    ratios, energy, poses, moved = cand, e, p, True
+                    ratios, score, poses, moved = cand, s, p, True
                 if moved:
-                    break   # this ratio went up: no need to try down
-    return CalibrationResult(
-        actor=actor_from_ratios(template, ratios), girth=float(ratios[-1]),
-        ratios=dict(zip(RATIOS, ratios.tolist())), energy_start=float(start),
-        energy=float(energy), frames=len(frames), data_s=frames[-1].t - frames[0].t,
-        trials=trial.count, compute_s=time.perf_counter() - began)
+                    break   # it went up: no need to try down
+    return ratios, score
