@@ -14,6 +14,7 @@ COMMAND_MODULES = {
     "gateway": "services.gateway", "router": "services.router", "tracker": "services.tracker",
     "vmc": "clients.vmc",
     "osc": "clients.osc_trackers",
+    "ros2": "clients.ros2",
     "view": "clients.viewer.server",
     "record": "clients.recorder",
     "export": "clients.export",

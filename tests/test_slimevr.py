@@ -292,3 +292,102 @@ def test_the_gateway_publishes_the_trackers_bundles_and_names_a_silent_one(tmp_p
             t.close()
         log.close()
     assert gateway.returncode == 0, (tmp_path / "gateway.log").read_text()
+
+
+# --- end to end: fake SlimeVR trackers drive the tracker ---------------------------------------
+
+def test_six_fake_trackers_drive_the_tracker_through_the_gateway(tmp_path):
+    """The synthetic IMU gateway's readings (on a prefix of their own) are sent by six
+    fake SlimeVR trackers to the SlimeVR gateway, whose bundles the tracker pairs with
+    the synthetic depth gateway's frames of the same clip and time."""
+    import queue
+
+    import zenoh
+    from common import config
+    from common.net.transport import free_port, loopback_args, loopback_config, query_json
+    from common.tracker.database import PoseDatabase
+    from stack import STACK_DB_CLIPS, Processes
+
+    port, udp, pid = free_port(), free_port(), os.getpid()
+    main, src = f"fpsv{pid}", f"fpsvsrc{pid}"
+    client = loopback_args(connect=[port], mode="client", shared_memory=False)
+    db = tmp_path / "db.npz"
+    PoseDatabase.build(config.data_dir(), clips=STACK_DB_CLIPS, progress=False).save(db)
+    procs = Processes(tmp_path, ["--prefix", main, *client])
+    trackers = [FakeTracker(("127.0.0.1", udp), mac(k), {0: BODY[n]})
+                for k, n in enumerate(IMU_NAMES)]
+    readings: queue.Queue = queue.Queue()
+    sent = {n: [] for n in IMU_NAMES}
+    published, poses = [], []
+    try:
+        procs.start("router", "router", net=["--prefix", main, *loopback_args(
+            listen=port, shared_memory=False)])
+        procs.start("tracker", "tracker", "--id", "trk", "--db", str(db), "--actor-clip",
+                    "cmu_mb/05/05_02.bvh.gz")
+        procs.start("slimevr", "gateway", "imu", "--source", "slimevr", "--udp-host",
+                    "127.0.0.1", "--udp-port", str(udp), "--name", "gws")
+        procs.start("depth", "gateway", "depth", "--source", "synthetic", "--name", "gwd")
+        procs.start("imu-src", "gateway", "imu", "--source", "synthetic", "--name", "gwi",
+                    net=["--prefix", src, *client])
+        with zenoh.open(loopback_config(connect=[port], mode="client",
+                                        shared_memory=False)) as session:
+            session.declare_subscriber(f"{src}/imu/body0", lambda s: readings.put(
+                schema.decode_imu(s.payload.to_bytes())))
+            session.declare_subscriber(f"{main}/imu/body0", lambda s: published.append(
+                schema.decode_imu(s.payload.to_bytes())))
+            session.declare_subscriber(f"{main}/pose/trk", lambda s: poses.append(
+                schema.decode_pose(s.payload.to_bytes())))
+            for t in trackers:
+                t.hello()
+
+            def relay(seconds: float) -> None:
+                """Each synthetic reading sent by its sensor's fake tracker."""
+                end = time.monotonic() + seconds
+                while time.monotonic() < end:
+                    try:
+                        bundle = readings.get(timeout=0.05)
+                    except queue.Empty:
+                        continue
+                    for t, name, q in zip(trackers, bundle.names, bundle.quat):
+                        t.pump()
+                        t.rotate({0: q})
+                        sent[name].append(q)
+
+            tracking = lambda: sum(p.state == "tracking" for p in poses) >= 30  # noqa: E731
+            relay_until = time.monotonic() + HANG_BOUND_S * 2
+            while not tracking() and time.monotonic() < relay_until:
+                relay(0.5)
+            assert tracking(), procs.logs_text()
+            n0, t0 = len(poses), time.monotonic()
+            relay(3.0)
+            rate = (len(poses) - n0) / (time.monotonic() - t0)
+            window = poses[n0:]
+            depth_rate = query_json(session, f"{main}/info/gwd")[f"{main}/info/gwd"]["stats"][
+                "rate_hz"]["depth"]
+    finally:
+        procs.stop_all()
+        for t in trackers:
+            t.close()
+    print(f"\n[slimevr] {rate:.1f} poses/s at {depth_rate:.1f} depth frames/s, "
+          f"{len(published)} bundles")
+    assert rate >= 0.8 * depth_rate
+    states = [p.state for p in window]
+    assert states.count("tracking") >= 0.9 * len(states)
+    assert any(p.lookup == "inertial" for p in window)      # the IMUs are in use
+    # What the gateway published is what the trackers sent, in the order sent: so the
+    # rotation between successive samples of a sensor is the one the trackers made.
+    for k, name in enumerate(IMU_NAMES):
+        mine = np.array(sent[name])
+        seen = [b.quat[k] for b in published if b.ok[k]]
+        assert len(seen) > 100
+        at = [int(np.argmax(np.abs(mine @ q))) for q in seen]
+        assert all(abs(mine[i] @ q) > 1 - 1e-6 for i, q in zip(at, seen))
+        assert at == sorted(at)
+        for (i, a), (j, b) in zip(zip(at, seen), zip(at[1:], seen[1:])):
+            assert angle(a, b) == pytest.approx(angle(mine[i], mine[j]), abs=1e-5)
+
+
+def angle(a, b) -> float:
+    """The rotation angle (rad) from unit quaternion a to b, exact for small angles."""
+    d = quat.mul(quat.conj(np.asarray(a, np.float64)), np.asarray(b, np.float64))
+    return 2.0 * float(np.arctan2(np.linalg.norm(d[1:]), abs(d[0])))
