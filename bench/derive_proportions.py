@@ -16,7 +16,6 @@ Run: python bench/derive_proportions.py [--data DIR]
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 

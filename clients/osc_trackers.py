@@ -36,12 +36,13 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from pythonosc.osc_message_builder import OscMessageBuilder
 
-from clients.udp_bridge import (BridgeError, RateCap, TrackerFollower, UdpSender, height_arg,
-                                open_udp, port_arg, positive_arg)
+from clients.bridge import (BridgeError, RateCap, TrackerFollower, UdpSender, add_bridge_args,
+                            bridge_names, height_arg, open_udp, port_arg, positive_arg,
+                            serve_poses)
 from clients.vmc import DEFAULT_CAMERA_HEIGHT, unity_global_rotation, unity_point
 from common import quat
 from common.net.service import RateMeter, Service, ServiceStopped
-from common.net.transport import TransportError, add_zenoh_args, check_name, config_from_args
+from common.net.transport import TransportError, add_zenoh_args, config_from_args
 from common.wire import schema
 
 log = logging.getLogger("fusepose.osc")
@@ -49,7 +50,6 @@ log = logging.getLogger("fusepose.osc")
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 9000            # VRChat's OSC input port
 DEFAULT_NAME = "osc"
-POSE_INBOX = 8
 EXIT_USAGE = 2
 
 # (OSC tracker id, tracker joint)
@@ -160,34 +160,19 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"the VRChat machine's address (default: {DEFAULT_HOST})")
     p.add_argument("--port", type=port_arg, default=DEFAULT_PORT,
                    help=f"its OSC input port (default: {DEFAULT_PORT})")
-    p.add_argument("--tracker", default="*",
-                   help="tracker to follow (default: any; the first heard until it goes quiet)")
     p.add_argument("--rate", type=positive_arg, metavar="HZ",
                    help="send at most HZ poses per second (default: every pose)")
     p.add_argument("--camera-height", type=height_arg, default=DEFAULT_CAMERA_HEIGHT,
                    metavar="M", help="depth camera's height above the floor, metres "
                                      f"(default: {DEFAULT_CAMERA_HEIGHT})")
-    p.add_argument("--name", default=DEFAULT_NAME,
-                   help=f"service name in the alive/info keys (default: {DEFAULT_NAME})")
+    add_bridge_args(p, DEFAULT_NAME)
     add_zenoh_args(p)
     return p
 
 
-def run(svc: Service, bridge: OscTrackerBridge, tracker: str) -> None:
-    inbox = svc.subscribe(svc.keys.pose(tracker), capacity=POSE_INBOX, decode=schema.decode_pose)
-    while svc.running:
-        got = inbox.get(timeout=1.0)
-        if got is not None:
-            bridge.on_pose(got.msg)
-
-
 def main(args: argparse.Namespace) -> int:
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO,
-                            format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
-        name = check_name("--name", args.name)
-        tracker = args.tracker if args.tracker == "*" else check_name("--tracker", args.tracker)
+        name, tracker = bridge_names(args)
         zconfig = config_from_args(args)
         sock = open_udp(args.host, args.port)
     except (BridgeError, TransportError) as exc:
@@ -202,7 +187,7 @@ def main(args: argparse.Namespace) -> int:
         with sock, Service("osc", name, zconfig, args.prefix, info_fn=bridge.stats,
                            summary=summary) as svc:
             log.info("osc %s: poses of %s -> %s:%d", name, tracker, args.host, args.port)
-            run(svc, bridge, tracker)
+            serve_poses(svc, tracker, bridge.on_pose)
         log.info("osc %s stopped: %s (%d poses sent)", name, svc.stop_reason,
                  bridge.counts["poses_sent"])
         return 0

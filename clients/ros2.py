@@ -38,9 +38,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from clients.bridge import TrackerFollower, add_bridge_args, bridge_names, serve_poses
 from common import quat
 from common.net.service import RateMeter, Service, ServiceStopped
-from common.net.transport import TransportError, add_zenoh_args, check_name, config_from_args
+from common.net.transport import TransportError, add_zenoh_args, config_from_args
 from common.wire import schema
 
 log = logging.getLogger("fusepose.ros2")
@@ -50,7 +51,6 @@ NODE = "fusepose"
 TF_TOPIC = ("/tf", "tf2_msgs/msg/TFMessage", 100)          # tf2's broadcaster depth
 SKELETON_TOPIC = ("/fusepose/skeleton", "visualization_msgs/msg/MarkerArray", 10)
 DEFAULT_DEPTH = 10           # rmw's default QoS depth: not written in a token
-POSE_INBOX = 8
 EXIT_USAGE = 2
 
 
@@ -186,8 +186,10 @@ class Ros2Bridge:
     """Pose messages in; each one published on /tf and /fusepose/skeleton through
     ``put(key, payload, attachment)``.  ``graph`` gives the keys and tokens."""
 
-    def __init__(self, graph: Graph, messages: Messages, put, clock=time.time):
+    def __init__(self, graph: Graph, messages: Messages, put, tracker: str = "*",
+                 clock=time.time):
         self.graph, self.messages, self._put, self._clock = graph, messages, put, clock
+        self._follower = TrackerFollower(tracker, log)
         self.topics = []
         for eid, (topic, typename, depth) in enumerate((TF_TOPIC, SKELETON_TOPIC), start=1):
             type_hash = messages.type_hash(typename)
@@ -195,7 +197,8 @@ class Ros2Bridge:
             self.topics.append({"topic": topic, "type": typename, "token": token,
                                 "key": graph.data_key(topic, typename, type_hash),
                                 "gid": gid_of(token), "sequence": 0})
-        self.counts = {"poses_in": 0, "poses_sent": 0, "unusable": 0, "skipped_lost": 0}
+        self.counts = {"poses_in": 0, "poses_sent": 0, "unusable": 0, "skipped_lost": 0,
+                       "other_tracker": 0}
         self._rate = RateMeter()
 
     @property
@@ -203,7 +206,11 @@ class Ros2Bridge:
         return [self.graph.node_token(), *(t["token"] for t in self.topics)]
 
     def on_pose(self, pose: schema.PoseMessage) -> bool:
+        """Publish one pose on both topics; False when skipped (another tracker, lost, bad)."""
         self.counts["poses_in"] += 1
+        if not self._follower.follows(pose.source, time.monotonic()):
+            self.counts["other_tracker"] += 1
+            return False
         if pose.state == "lost":
             self.counts["skipped_lost"] += 1
             return False
@@ -223,6 +230,7 @@ class Ros2Bridge:
 
     def stats(self) -> dict:
         return {**self.counts, "pose_rate_hz": round(self._rate.rate(), 3),
+                "tracker": self._follower.tracker,
                 "topics": {t["topic"]: {"key": t["key"], "samples": t["sequence"]}
                            for t in self.topics}}
 
@@ -234,32 +242,18 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     "visualization_msgs/MarkerArray on /fusepose/skeleton, as the ROS 2 "
                     "node /fusepose over rmw_zenoh (RViz sees them through rmw_zenohd).")
     p.add_argument("--domain", type=int, default=0, help="ROS domain id (default: 0)")
-    p.add_argument("--tracker", default="*", help="tracker to follow (default: any)")
     p.add_argument("--root-frame", default="fusepose_camera",
                    help="the frame the Hips transform hangs from (default: fusepose_camera)")
     p.add_argument("--frame-prefix", default="",
                    help="put before every joint's frame name (e.g. person0/)")
-    p.add_argument("--name", default=DEFAULT_NAME,
-                   help=f"service name in the alive/info keys (default: {DEFAULT_NAME})")
+    add_bridge_args(p, DEFAULT_NAME)
     add_zenoh_args(p)
     return p
 
 
-def run(svc: Service, bridge: Ros2Bridge, tracker: str) -> None:
-    inbox = svc.subscribe(svc.keys.pose(tracker), capacity=POSE_INBOX, decode=schema.decode_pose)
-    while svc.running:
-        got = inbox.get(timeout=1.0)
-        if got is not None:
-            bridge.on_pose(got.msg)
-
-
 def main(args: argparse.Namespace) -> int:
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO,
-                            format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
-        name = check_name("--name", args.name)
-        tracker = args.tracker if args.tracker == "*" else check_name("--tracker", args.tracker)
+        name, tracker = bridge_names(args)
         if not 0 <= args.domain <= 232:
             raise Ros2Error(f"--domain {args.domain}: a ROS domain id is 0..232")
         zconfig = config_from_args(args)
@@ -284,12 +278,12 @@ def main(args: argparse.Namespace) -> int:
                     publishers[key] = session.declare_publisher(key)
                 publishers[key].put(payload, attachment=extra)
 
-            bridge = Ros2Bridge(Graph(args.domain, str(session.zid())), messages, put)
+            bridge = Ros2Bridge(Graph(args.domain, str(session.zid())), messages, put, tracker)
             made.append(bridge)
             tokens = [session.liveliness().declare_token(t) for t in bridge.tokens]
             log.info("ros2 %s: poses of %s -> domain %d, /tf and %s", name, tracker,
                      args.domain, SKELETON_TOPIC[0])
-            run(svc, bridge, tracker)
+            serve_poses(svc, tracker, bridge.on_pose)
             for token in tokens:
                 token.undeclare()
         log.info("ros2 %s stopped: %s (%d poses sent)", name, svc.stop_reason,

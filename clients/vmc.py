@@ -48,11 +48,12 @@ from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message import OscMessage
 from pythonosc.osc_message_builder import OscMessageBuilder
 
-from clients.udp_bridge import (BridgeError, RateCap, TrackerFollower, UdpSender, height_arg,
-                                open_udp, port_arg, positive_arg)
+from clients.bridge import (BridgeError, RateCap, TrackerFollower, UdpSender, add_bridge_args,
+                            bridge_names, height_arg, open_udp, port_arg, positive_arg,
+                            serve_poses)
 from common import quat
 from common.net.service import RateMeter, Service, ServiceStopped
-from common.net.transport import TransportError, add_zenoh_args, check_name, config_from_args
+from common.net.transport import TransportError, add_zenoh_args, config_from_args
 from common.wire import schema
 
 log = logging.getLogger("fusepose.vmc")
@@ -62,7 +63,6 @@ DEFAULT_PORT = 39539           # the marionette port of the VMC protocol
 DEFAULT_NAME = "vmc"
 DEFAULT_CAMERA_HEIGHT = 1.0    # metres above the floor
 MAX_DATAGRAM = 1400            # bytes: an Ethernet frame less IP/UDP headers, no fragments
-POSE_INBOX = 8                 # poses queued between zenoh and the sender
 HEARTBEAT_S = 1.0              # no pose this long: an "OK 0" + time heartbeat
 EXIT_USAGE = 2
 
@@ -283,36 +283,19 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"receiver's address (default: {DEFAULT_HOST})")
     p.add_argument("--port", type=port_arg, default=DEFAULT_PORT,
                    help=f"receiver's UDP port (default: {DEFAULT_PORT})")
-    p.add_argument("--tracker", default="*",
-                   help="tracker to follow (default: any; the first heard until it goes quiet)")
     p.add_argument("--rate", type=positive_arg, metavar="HZ",
                    help="send at most HZ frames per second (default: every pose)")
     p.add_argument("--camera-height", type=height_arg, default=DEFAULT_CAMERA_HEIGHT, metavar="M",
                    help="depth camera's height above the floor, metres: the avatar's floor "
                         f"(default: {DEFAULT_CAMERA_HEIGHT})")
-    p.add_argument("--name", default=DEFAULT_NAME,
-                   help=f"service name in the alive/info keys (default: {DEFAULT_NAME})")
+    add_bridge_args(p, DEFAULT_NAME)
     add_zenoh_args(p)
     return p
 
 
-def run(svc: Service, bridge: VmcBridge, tracker: str) -> None:
-    inbox = svc.subscribe(svc.keys.pose(tracker), capacity=POSE_INBOX, decode=schema.decode_pose)
-    while svc.running:
-        got = inbox.get(timeout=HEARTBEAT_S)
-        if got is not None:
-            bridge.on_pose(got.msg)
-        elif svc.running:
-            bridge.heartbeat()
-
-
 def main(args: argparse.Namespace) -> int:
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.INFO,
-                            format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
-        name = check_name("--name", args.name)
-        tracker = args.tracker if args.tracker == "*" else check_name("--tracker", args.tracker)
+        name, tracker = bridge_names(args)
         zconfig = config_from_args(args)
         sock = open_udp(args.host, args.port)
     except (BridgeError, TransportError) as exc:
@@ -326,7 +309,7 @@ def main(args: argparse.Namespace) -> int:
         with sock, Service("vmc", name, zconfig, args.prefix, info_fn=bridge.stats,
                            summary=summary) as svc:
             log.info("vmc %s: poses of %s -> %s:%d", name, tracker, args.host, args.port)
-            run(svc, bridge, tracker)
+            serve_poses(svc, tracker, bridge.on_pose, HEARTBEAT_S, bridge.heartbeat)
         log.info("vmc %s stopped: %s (%d frames sent)", name, svc.stop_reason,
                  bridge.counts["frames_sent"])
         return 0

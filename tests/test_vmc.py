@@ -10,7 +10,8 @@ import pytest
 from pythonosc.osc_bundle import OscBundle
 from scipy.spatial.transform import Rotation
 
-from clients import udp_bridge, vmc
+from clients import vmc
+from clients.bridge import RateCap
 from common import config, quat
 from common.config import resolve_bvh
 from common.motion import load_motion
@@ -220,7 +221,7 @@ def test_ok_follows_the_tracker_state():
 
 def test_the_rate_cap_keeps_the_average_and_passes_everything_without_a_cap():
     def admitted(hz, times):
-        cap = udp_bridge.RateCap(hz)
+        cap = RateCap(hz)
         return sum(cap.admit(t) for t in times)
 
     steady = np.arange(90) / 30.0                      # 3 s at 30 Hz

@@ -1,8 +1,8 @@
-"""What the pose-to-UDP bridges share (``fusepose vmc``, ``fusepose osc``).
+"""What the pose bridges share (``fusepose vmc``, ``osc``, ``ros2``).
 
-Both follow one tracker's poses, may cap their rate, and send datagrams to a
-receiver that may not be listening: a failed send is counted and logged once
-per outage, never fatal.
+Each follows one tracker's poses from a small inbox; the UDP ones may cap
+their rate and send datagrams to a receiver that may not be listening: a
+failed send is counted and logged once per outage, never fatal.
 """
 from __future__ import annotations
 
@@ -12,7 +12,11 @@ import math
 import socket
 from collections.abc import Callable, Iterable
 
+from common.net.transport import check_name
+from common.wire import schema
+
 SWITCH_AFTER_S = 1.0   # following any tracker: switch when the followed one went quiet
+POSE_INBOX = 8         # poses queued between zenoh and the bridge
 
 
 class BridgeError(ValueError):
@@ -128,3 +132,37 @@ def positive_arg(text: str) -> float:
 
 def height_arg(text: str) -> float:
     return _finite(text, "a height in metres")
+
+
+# --- the command's frame ----------------------------------------------------------------
+
+def add_bridge_args(p: argparse.ArgumentParser, default_name: str) -> None:
+    """--tracker and --name, as every bridge has them (the zenoh options come last)."""
+    p.add_argument("--tracker", default="*",
+                   help="tracker to follow (default: any; the first heard until it goes quiet)")
+    p.add_argument("--name", default=default_name,
+                   help=f"service name in the alive/info keys (default: {default_name})")
+
+
+def bridge_names(args: argparse.Namespace) -> tuple[str, str]:
+    """(service name, tracker) of the options, checked (TransportError when bad); and
+    the log format, when nothing configured logging yet."""
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=logging.INFO,
+                            format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    name = check_name("--name", args.name)
+    tracker = args.tracker if args.tracker == "*" else check_name("--tracker", args.tracker)
+    return name, tracker
+
+
+def serve_poses(svc, tracker: str, on_pose: Callable, idle_s: float = 1.0,
+                on_idle: Callable[[], object] | None = None) -> None:
+    """The bridge's main loop: each pose of ``tracker`` (a few queued, oldest dropped
+    first) to ``on_pose``; ``on_idle`` after ``idle_s`` without one."""
+    inbox = svc.subscribe(svc.keys.pose(tracker), capacity=POSE_INBOX, decode=schema.decode_pose)
+    while svc.running:
+        got = inbox.get(timeout=idle_s)
+        if got is not None:
+            on_pose(got.msg)
+        elif svc.running and on_idle is not None:
+            on_idle()
