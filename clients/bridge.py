@@ -10,6 +10,7 @@ import argparse
 import logging
 import math
 import socket
+import sys
 from collections.abc import Callable, Iterable
 
 from common.net.transport import check_name
@@ -17,6 +18,8 @@ from common.wire import schema
 
 SWITCH_AFTER_S = 1.0   # following any tracker: switch when the followed one went quiet
 POSE_INBOX = 8         # poses queued between zenoh and the bridge
+DEFAULT_HOST = "127.0.0.1"
+EXIT_USAGE = 2
 
 
 class BridgeError(ValueError):
@@ -166,3 +169,50 @@ def serve_poses(svc, tracker: str, on_pose: Callable, idle_s: float = 1.0,
             on_pose(got.msg)
         elif svc.running and on_idle is not None:
             on_idle()
+
+
+def add_udp_args(p: argparse.ArgumentParser, port: int, receiver: str,
+                 camera_height: float) -> None:
+    """--host, --port, --rate, --camera-height of a bridge that sends UDP datagrams."""
+    p.add_argument("--host", default=DEFAULT_HOST,
+                   help=f"the {receiver}'s address (default: {DEFAULT_HOST})")
+    p.add_argument("--port", type=port_arg, default=port,
+                   help=f"the {receiver}'s UDP port (default: {port})")
+    p.add_argument("--rate", type=positive_arg, metavar="HZ",
+                   help="send at most HZ poses per second (default: every pose)")
+    p.add_argument("--camera-height", type=height_arg, default=camera_height, metavar="M",
+                   help="depth camera's height above the floor, metres: the avatar's floor "
+                        f"(default: {camera_height})")
+
+
+def run_udp_bridge(args: argparse.Namespace, kind: str, make: Callable, summary: dict,
+                   log: logging.Logger, idle_s: float = 1.0) -> int:
+    """The command of a UDP bridge: options checked, the socket opened, then the
+    service's pose loop until SIGTERM/SIGINT; ``make(send, tracker)`` builds the
+    bridge (``on_pose``, ``stats``, optionally ``heartbeat`` after ``idle_s``).
+    Exit status 0, or 2 for bad options."""
+    from common.net.service import Service, ServiceStopped
+    from common.net.transport import TransportError, config_from_args
+    try:
+        name, tracker = bridge_names(args)
+        zconfig = config_from_args(args)
+        sock = open_udp(args.host, args.port)
+    except (BridgeError, TransportError) as exc:
+        print(f"fusepose {kind}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    bridge = make(sock.send, tracker)
+    summary = {"host": args.host, "port": args.port, "tracker": tracker, "rate_hz": args.rate,
+               "camera_height_m": args.camera_height, **summary}
+    try:
+        with sock, Service(kind, name, zconfig, args.prefix, info_fn=bridge.stats,
+                           summary=summary) as svc:
+            log.info("%s %s: poses of %s -> %s:%d", kind, name, tracker, args.host, args.port)
+            serve_poses(svc, tracker, bridge.on_pose, idle_s, getattr(bridge, "heartbeat", None))
+        log.info("%s %s stopped: %s (%d poses in)", kind, name, svc.stop_reason,
+                 bridge.counts["poses_in"])
+        return 0
+    except ServiceStopped:
+        return 0
+    except TransportError as exc:
+        print(f"fusepose {kind}: {exc}", file=sys.stderr)
+        return EXIT_USAGE

@@ -29,28 +29,24 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
 from pythonosc.osc_message_builder import OscMessageBuilder
 
-from clients.bridge import (BridgeError, RateCap, TrackerFollower, UdpSender, add_bridge_args,
-                            bridge_names, height_arg, open_udp, port_arg, positive_arg,
-                            serve_poses)
+from clients.bridge import (RateCap, TrackerFollower, UdpSender, add_bridge_args, add_udp_args,
+                            run_udp_bridge)
 from clients.vmc import DEFAULT_CAMERA_HEIGHT, unity_global_rotation, unity_point
 from common import quat
-from common.net.service import RateMeter, Service, ServiceStopped
-from common.net.transport import TransportError, add_zenoh_args, config_from_args
+from common.net.service import RateMeter
+from common.net.transport import add_zenoh_args
 from common.wire import schema
 
 log = logging.getLogger("fusepose.osc")
 
-DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 9000            # VRChat's OSC input port
 DEFAULT_NAME = "osc"
-EXIT_USAGE = 2
 
 # (OSC tracker id, tracker joint)
 TRACKERS: tuple[tuple[str, str], ...] = (
@@ -156,43 +152,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "osc", help="VRChat OSC trackers (UDP) from the tracked poses",
         description="Sends hip, chest, feet, knees and elbows of every tracked pose as "
                     "VRChat OSC trackers 1-8, and the head for alignment.")
-    p.add_argument("--host", default=DEFAULT_HOST,
-                   help=f"the VRChat machine's address (default: {DEFAULT_HOST})")
-    p.add_argument("--port", type=port_arg, default=DEFAULT_PORT,
-                   help=f"its OSC input port (default: {DEFAULT_PORT})")
-    p.add_argument("--rate", type=positive_arg, metavar="HZ",
-                   help="send at most HZ poses per second (default: every pose)")
-    p.add_argument("--camera-height", type=height_arg, default=DEFAULT_CAMERA_HEIGHT,
-                   metavar="M", help="depth camera's height above the floor, metres "
-                                     f"(default: {DEFAULT_CAMERA_HEIGHT})")
+    add_udp_args(p, DEFAULT_PORT, "VRChat machine", DEFAULT_CAMERA_HEIGHT)
     add_bridge_args(p, DEFAULT_NAME)
     add_zenoh_args(p)
     return p
 
 
 def main(args: argparse.Namespace) -> int:
-    try:
-        name, tracker = bridge_names(args)
-        zconfig = config_from_args(args)
-        sock = open_udp(args.host, args.port)
-    except (BridgeError, TransportError) as exc:
-        print(f"fusepose osc: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    bridge = OscTrackerBridge(sock.send, tracker=tracker, rate=args.rate,
-                              camera_height=args.camera_height)
-    summary = {"host": args.host, "port": args.port, "tracker": tracker, "rate_hz": args.rate,
-               "camera_height_m": args.camera_height,
-               "trackers": {tid: joint for tid, joint in TRACKERS}}
-    try:
-        with sock, Service("osc", name, zconfig, args.prefix, info_fn=bridge.stats,
-                           summary=summary) as svc:
-            log.info("osc %s: poses of %s -> %s:%d", name, tracker, args.host, args.port)
-            serve_poses(svc, tracker, bridge.on_pose)
-        log.info("osc %s stopped: %s (%d poses sent)", name, svc.stop_reason,
-                 bridge.counts["poses_sent"])
-        return 0
-    except ServiceStopped:
-        return 0
-    except TransportError as exc:
-        print(f"fusepose osc: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    return run_udp_bridge(
+        args, "osc", lambda send, tracker: OscTrackerBridge(
+            send, tracker=tracker, rate=args.rate, camera_height=args.camera_height),
+        {"trackers": {tid: joint for tid, joint in TRACKERS}}, log)

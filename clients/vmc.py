@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -48,23 +47,20 @@ from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message import OscMessage
 from pythonosc.osc_message_builder import OscMessageBuilder
 
-from clients.bridge import (BridgeError, RateCap, TrackerFollower, UdpSender, add_bridge_args,
-                            bridge_names, height_arg, open_udp, port_arg, positive_arg,
-                            serve_poses)
+from clients.bridge import (RateCap, TrackerFollower, UdpSender, add_bridge_args, add_udp_args,
+                            run_udp_bridge)
 from common import quat
-from common.net.service import RateMeter, Service, ServiceStopped
-from common.net.transport import TransportError, add_zenoh_args, config_from_args
+from common.net.service import RateMeter
+from common.net.transport import add_zenoh_args
 from common.wire import schema
 
 log = logging.getLogger("fusepose.vmc")
 
-DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 39539           # the marionette port of the VMC protocol
 DEFAULT_NAME = "vmc"
 DEFAULT_CAMERA_HEIGHT = 1.0    # metres above the floor
 MAX_DATAGRAM = 1400            # bytes: an Ethernet frame less IP/UDP headers, no fragments
 HEARTBEAT_S = 1.0              # no pose this long: an "OK 0" + time heartbeat
-EXIT_USAGE = 2
 
 # (Unity bone, tracker joint, Unity parent); parents first.
 BONES: tuple[tuple[str, str, str | None], ...] = (
@@ -279,42 +275,14 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description="Sends every tracked pose as Virtual Motion Capture protocol messages "
                     "(a normalised Unity humanoid) to a VMC receiver: EVMC4U, VMC4UE, "
                     "Godot, VMC4B, VSeeFace.")
-    p.add_argument("--host", default=DEFAULT_HOST,
-                   help=f"receiver's address (default: {DEFAULT_HOST})")
-    p.add_argument("--port", type=port_arg, default=DEFAULT_PORT,
-                   help=f"receiver's UDP port (default: {DEFAULT_PORT})")
-    p.add_argument("--rate", type=positive_arg, metavar="HZ",
-                   help="send at most HZ frames per second (default: every pose)")
-    p.add_argument("--camera-height", type=height_arg, default=DEFAULT_CAMERA_HEIGHT, metavar="M",
-                   help="depth camera's height above the floor, metres: the avatar's floor "
-                        f"(default: {DEFAULT_CAMERA_HEIGHT})")
+    add_udp_args(p, DEFAULT_PORT, "VMC receiver", DEFAULT_CAMERA_HEIGHT)
     add_bridge_args(p, DEFAULT_NAME)
     add_zenoh_args(p)
     return p
 
 
 def main(args: argparse.Namespace) -> int:
-    try:
-        name, tracker = bridge_names(args)
-        zconfig = config_from_args(args)
-        sock = open_udp(args.host, args.port)
-    except (BridgeError, TransportError) as exc:
-        print(f"fusepose vmc: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    bridge = VmcBridge(sock.send, tracker=tracker, rate=args.rate,
-                       camera_height=args.camera_height)
-    summary = {"host": args.host, "port": args.port, "tracker": tracker, "rate_hz": args.rate,
-               "camera_height_m": args.camera_height, "bones": list(BONE_NAMES)}
-    try:
-        with sock, Service("vmc", name, zconfig, args.prefix, info_fn=bridge.stats,
-                           summary=summary) as svc:
-            log.info("vmc %s: poses of %s -> %s:%d", name, tracker, args.host, args.port)
-            serve_poses(svc, tracker, bridge.on_pose, HEARTBEAT_S, bridge.heartbeat)
-        log.info("vmc %s stopped: %s (%d frames sent)", name, svc.stop_reason,
-                 bridge.counts["frames_sent"])
-        return 0
-    except ServiceStopped:
-        return 0
-    except TransportError as exc:
-        print(f"fusepose vmc: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    return run_udp_bridge(
+        args, "vmc", lambda send, tracker: VmcBridge(send, tracker=tracker, rate=args.rate,
+                                                     camera_height=args.camera_height),
+        {"bones": list(BONE_NAMES)}, log, HEARTBEAT_S)
