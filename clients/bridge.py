@@ -63,6 +63,37 @@ class TrackerFollower:
         return True
 
 
+class PoseGate:
+    """Which poses a bridge passes on: the followed tracker's (TrackerFollower), not
+    "lost" ones unless ``lost``, at most ``rate`` a second (RateCap).  ``admit`` counts
+    every pose in ``counts`` (poses_in, and other_tracker, skipped_lost or
+    skipped_rate for those it keeps back)."""
+
+    def __init__(self, tracker: str, log: logging.Logger, rate: float | None = None,
+                 lost: bool = True):
+        self._follower = TrackerFollower(tracker, log)
+        self._cap = RateCap(rate)
+        self._lost = lost
+        self.counts = {"poses_in": 0, "other_tracker": 0, "skipped_lost": 0, "skipped_rate": 0}
+
+    @property
+    def tracker(self) -> str | None:
+        return self._follower.tracker
+
+    def admit(self, source: str, state: str, now: float) -> bool:
+        self.counts["poses_in"] += 1
+        if not self._follower.follows(source, now):
+            why = "other_tracker"
+        elif state == "lost" and not self._lost:
+            why = "skipped_lost"
+        elif not self._cap.admit(now):
+            why = "skipped_rate"
+        else:
+            return True
+        self.counts[why] += 1
+        return False
+
+
 class UdpSender:
     """Datagrams out through ``send``; failures (no receiver: ICMP port unreachable
     comes back as ConnectionRefusedError) counted, the next datagram sent as usual."""
@@ -209,7 +240,7 @@ def run_udp_bridge(args: argparse.Namespace, kind: str, make: Callable, summary:
             log.info("%s %s: poses of %s -> %s:%d", kind, name, tracker, args.host, args.port)
             serve_poses(svc, tracker, bridge.on_pose, idle_s, getattr(bridge, "heartbeat", None))
         log.info("%s %s stopped: %s (%d poses in)", kind, name, svc.stop_reason,
-                 bridge.counts["poses_in"])
+                 bridge.stats()["poses_in"])
         return 0
     except ServiceStopped:
         return 0

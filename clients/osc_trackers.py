@@ -35,7 +35,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from pythonosc.osc_message_builder import OscMessageBuilder
 
-from clients.bridge import (RateCap, TrackerFollower, UdpSender, add_bridge_args, add_udp_args,
+from clients.bridge import (PoseGate, UdpSender, add_bridge_args, add_udp_args,
                             run_udp_bridge)
 from clients.vmc import DEFAULT_CAMERA_HEIGHT, unity_global_rotation, unity_point
 from common import quat
@@ -103,30 +103,19 @@ class OscTrackerBridge:
                  rate: float | None = None, camera_height: float = DEFAULT_CAMERA_HEIGHT,
                  clock: Callable[[], float] = time.monotonic):
         self._out = UdpSender(send, "OSC receiver", log)
-        self._follower = TrackerFollower(tracker, log)
-        self._cap = RateCap(rate)
+        self.gate = PoseGate(tracker, log, rate, lost=False)
         self.camera_height = camera_height
         self._clock = clock
-        self.counts = {"poses_in": 0, "poses_sent": 0, "skipped_rate": 0, "skipped_lost": 0,
-                       "other_tracker": 0, "unusable": 0}
+        self.counts = {"poses_sent": 0, "unusable": 0}
         self._rate = RateMeter()
 
     @property
     def tracker(self) -> str | None:
-        return self._follower.tracker
+        return self.gate.tracker
 
     def on_pose(self, msg: schema.PoseMessage) -> bool:
         """Send one pose's trackers; False when skipped (other tracker, lost, rate, bad)."""
-        now = self._clock()
-        self.counts["poses_in"] += 1
-        if not self._follower.follows(msg.source, now):
-            self.counts["other_tracker"] += 1
-            return False
-        if msg.state == "lost":
-            self.counts["skipped_lost"] += 1
-            return False
-        if not self._cap.admit(now):
-            self.counts["skipped_rate"] += 1
+        if not self.gate.admit(msg.source, msg.state, self._clock()):
             return False
         try:
             datagrams = tracker_messages(msg.joints, msg.position, msg.rotation,
@@ -142,7 +131,8 @@ class OscTrackerBridge:
 
     def stats(self) -> dict:
         """For the info reply (a zenoh thread: plain reads only)."""
-        return {**self.counts, "datagrams_sent": self._out.sent, "send_errors": self._out.errors,
+        return {**self.gate.counts, **self.counts, "datagrams_sent": self._out.sent,
+                "send_errors": self._out.errors,
                 "pose_rate_hz": round(self._rate.rate(), 3), "tracker": self.tracker,
                 "last_send_error": self._out.last_error}
 

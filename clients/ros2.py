@@ -38,7 +38,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from clients.bridge import TrackerFollower, add_bridge_args, bridge_names, serve_poses
+from clients.bridge import PoseGate, add_bridge_args, bridge_names, serve_poses
 from common import quat
 from common.net.service import RateMeter, Service, ServiceStopped
 from common.net.transport import TransportError, add_zenoh_args, config_from_args
@@ -189,7 +189,7 @@ class Ros2Bridge:
     def __init__(self, graph: Graph, messages: Messages, put, tracker: str = "*",
                  clock=time.time):
         self.graph, self.messages, self._put, self._clock = graph, messages, put, clock
-        self._follower = TrackerFollower(tracker, log)
+        self.gate = PoseGate(tracker, log, lost=False)
         self.topics = []
         for eid, (topic, typename, depth) in enumerate((TF_TOPIC, SKELETON_TOPIC), start=1):
             type_hash = messages.type_hash(typename)
@@ -197,8 +197,7 @@ class Ros2Bridge:
             self.topics.append({"topic": topic, "type": typename, "token": token,
                                 "key": graph.data_key(topic, typename, type_hash),
                                 "gid": gid_of(token), "sequence": 0})
-        self.counts = {"poses_in": 0, "poses_sent": 0, "unusable": 0, "skipped_lost": 0,
-                       "other_tracker": 0}
+        self.counts = {"poses_sent": 0, "unusable": 0}
         self._rate = RateMeter()
 
     @property
@@ -207,12 +206,7 @@ class Ros2Bridge:
 
     def on_pose(self, pose: schema.PoseMessage) -> bool:
         """Publish one pose on both topics; False when skipped (another tracker, lost, bad)."""
-        self.counts["poses_in"] += 1
-        if not self._follower.follows(pose.source, time.monotonic()):
-            self.counts["other_tracker"] += 1
-            return False
-        if pose.state == "lost":
-            self.counts["skipped_lost"] += 1
+        if not self.gate.admit(pose.source, pose.state, time.monotonic()):
             return False
         try:
             payloads = (self.messages.tf(pose), self.messages.skeleton(pose))
@@ -229,8 +223,8 @@ class Ros2Bridge:
         return True
 
     def stats(self) -> dict:
-        return {**self.counts, "pose_rate_hz": round(self._rate.rate(), 3),
-                "tracker": self._follower.tracker,
+        return {**self.gate.counts, **self.counts, "pose_rate_hz": round(self._rate.rate(), 3),
+                "tracker": self.gate.tracker,
                 "topics": {t["topic"]: {"key": t["key"], "samples": t["sequence"]}
                            for t in self.topics}}
 

@@ -47,7 +47,7 @@ from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message import OscMessage
 from pythonosc.osc_message_builder import OscMessageBuilder
 
-from clients.bridge import (RateCap, TrackerFollower, UdpSender, add_bridge_args, add_udp_args,
+from clients.bridge import (PoseGate, UdpSender, add_bridge_args, add_udp_args,
                             run_udp_bridge)
 from common import quat
 from common.net.service import RateMeter
@@ -212,30 +212,23 @@ class VmcBridge:
                  rate: float | None = None, camera_height: float = DEFAULT_CAMERA_HEIGHT,
                  clock: Callable[[], float] = time.monotonic):
         self._out = UdpSender(send, "VMC receiver", log)
-        self._follower = TrackerFollower(tracker, log)
+        self.gate = PoseGate(tracker, log, rate)
         self.camera_height = camera_height
-        self._cap = RateCap(rate)
         self._clock = clock
         self._start = clock()
         self.calibration = UNCALIBRATED
         self.state: str | None = None
-        self.counts = {"poses_in": 0, "frames_sent": 0, "skipped_rate": 0, "other_tracker": 0,
-                       "unusable": 0, "heartbeats": 0}
+        self.counts = {"frames_sent": 0, "unusable": 0, "heartbeats": 0}
         self._frames = RateMeter()
 
     @property
     def tracker(self) -> str | None:
-        return self._follower.tracker
+        return self.gate.tracker
 
     def on_pose(self, msg: schema.PoseMessage) -> bool:
         """Send one pose as a VMC frame; False when skipped (rate cap, other tracker, bad)."""
         now = self._clock()
-        self.counts["poses_in"] += 1
-        if not self._follower.follows(msg.source, now):
-            self.counts["other_tracker"] += 1
-            return False
-        if not self._cap.admit(now):
-            self.counts["skipped_rate"] += 1
+        if not self.gate.admit(msg.source, msg.state, now):
             return False
         try:
             pose = unity_pose(msg.joints, msg.position, msg.rotation, self.camera_height)
@@ -261,7 +254,8 @@ class VmcBridge:
 
     def stats(self) -> dict:
         """For the info reply (a zenoh thread: plain reads only)."""
-        return {**self.counts, "datagrams_sent": self._out.sent, "send_errors": self._out.errors,
+        return {**self.gate.counts, **self.counts, "datagrams_sent": self._out.sent,
+                "send_errors": self._out.errors,
                 "frame_rate_hz": round(self._frames.rate(), 3), "tracker": self.tracker,
                 "state": self.state, "calibration": self.calibration,
                 "last_send_error": self._out.last_error}

@@ -254,7 +254,7 @@ def test_the_bridge_counts_failed_sends_goes_on_and_follows_one_tracker(motion):
     assert not bridge.on_pose(pose_message(motion, source="other"))
     assert bridge.on_pose(pose_message(motion, state="lost"))
     assert parse(sent)[-2][1] == [1, 3, 0, 0]     # calibrated before, lost now
-    assert bridge.counts["other_tracker"] == 1 and bridge.tracker == TRACKER
+    assert bridge.stats()["other_tracker"] == 1 and bridge.tracker == TRACKER
     now[0] = 2.0                                            # the first tracker went quiet
     assert bridge.on_pose(pose_message(motion, source="other"))
     assert bridge.tracker == "other" and bridge.counts["frames_sent"] == 3
