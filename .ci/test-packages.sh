@@ -18,6 +18,8 @@ have sysctl || missing+=(procps)
     || missing+=(systemd)
 # tests/test_secure.py: deploy/tls/make-certs.sh and the checks of the certificates it makes.
 have openssl || missing+=(openssl)
+# tests/test_realsense.py: pyrealsense2 (librealsense) loads libusb-1.0.
+compgen -G "/usr/lib/*/libusb-1.0.so.0" >/dev/null || missing+=(libusb-1.0-0)
 
 [ ${#missing[@]} -eq 0 ] && exit 0
 if [ "$(id -u)" -ne 0 ] || ! have apt-get; then

@@ -97,7 +97,9 @@ def _add_common(p: argparse.ArgumentParser, sensor_default: str) -> None:
                    help=f"sensor noise seed; use the same for both gateways (default: {DEFAULT_SEED})")
     p.add_argument("--data", help="data folder (default: $FUSEPOSE_DATA or ../shared/data)")
     g = p.add_argument_group("replay")
-    g.add_argument("--recording", metavar="REC", help="recording to replay")
+    g.add_argument("--recording", metavar="REC",
+                   help="recording to replay (realsense: a .bag or .db3 played through "
+                        "librealsense, at its own resolution and intrinsics)")
     g.add_argument("--loop", action="store_true", help="replay again and again")
     g.add_argument("--speed", type=float, default=1.0, help="replay speed factor (default: 1)")
     g.add_argument("--start-at", type=float, metavar="UNIX_TIME",
@@ -154,10 +156,17 @@ def depth_source(args) -> Source:
                                encoding=args.encoding or "u16+zlib")
         return depth.SyntheticDepth(_rig(args, settings))
     w, h = _resolution(args.resolution, (640, 480))
-    cls = depth.RealSenseDepth if args.source == "realsense" else depth.OpenNIDepth
-    return cls(sensor=args.sensor or f"{args.source}0", device=args.device, width=w, height=h,
-               fps=args.fps, encoding=args.encoding or "u16+zlib",
-               latency_s=args.latency_ms / 1e3)
+    settings = dict(sensor=args.sensor or f"{args.source}0", device=args.device, width=w,
+                    height=h, fps=args.fps, encoding=args.encoding or "u16+zlib",
+                    latency_s=args.latency_ms / 1e3)
+    if args.source == "openni":
+        if args.recording:
+            raise SourceError("--recording with a camera source: only --source realsense "
+                              "plays its own recordings (.bag, .db3)")
+        return depth.OpenNIDepth(**settings)
+    if args.recording and not Path(args.recording).is_file():
+        raise SourceError(f"RealSense recording {args.recording} not found")
+    return depth.RealSenseDepth(recording=args.recording, loop=args.loop, **settings)
 
 
 def imu_source(args) -> Source:

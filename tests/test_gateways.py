@@ -318,6 +318,9 @@ def _run_gateway(argv, env=None) -> subprocess.CompletedProcess:
     ("openni", {"openni": FAKE_OPENNI_NO_RUNTIME}, "OpenNI2 runtime cannot be loaded"),
 ])
 def test_camera_sources_fail_clearly_without_camera_or_library(tmp_path, source, fakes, message):
+    if not fakes:   # the libraries not there (pyrealsense2 is, for tests/test_realsense.py)
+        for module in ("pyrealsense2", "openni"):
+            (tmp_path / f"{module}.py").write_text(f"raise ImportError('No module named {module}')")
     env = _fake_modules(tmp_path, **fakes) if fakes else {**os.environ, "PYTHONPATH": str(tmp_path)}
     done = _run_gateway(["depth", "--source", source], env)
     assert done.returncode == 3, done.stderr

@@ -36,9 +36,14 @@ class RigSettings:
     depth_sensor: str = "kinect0"
     imu_sensor: str = "body0"
     encoding: str = "u16+zlib"
+    # Another camera than a Kinect's (its own width and height then; None: Kinect v1 at
+    # width x height).
+    intrinsics: Intrinsics | None = None
 
     def to_meta(self) -> dict:
-        return dict(self.__dict__)
+        meta = dict(self.__dict__)
+        meta["intrinsics"] = None if self.intrinsics is None else self.intrinsics.to_meta()
+        return meta
 
 
 class SyntheticRig:
@@ -54,7 +59,7 @@ class SyntheticRig:
         self.bvh_start = float(bvh_start)
         self.bvh_end = float(bvh_end)
         self.t0 = float(t0)
-        self.intr: Intrinsics = kinect_v1(settings.width, settings.height)
+        self.intr: Intrinsics = settings.intrinsics or kinect_v1(settings.width, settings.height)
         self.depth_model = DepthSensorModel(kinect, scene)
         depth_seq, imu_seq = np.random.SeedSequence(self.seed).spawn(2)
         self._depth_rng = np.random.default_rng(depth_seq)

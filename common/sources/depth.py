@@ -15,8 +15,8 @@ import time
 
 import numpy as np
 
-from common.sources import (DeviceLost, Outgoing, Source, SourceError, SourceUnavailable,
-                            Tally, Wait, optional_import)
+from common.sources import (DeviceLost, Outgoing, Source, SourceError, SourceExhausted,
+                            SourceUnavailable, Tally, Wait, optional_import)
 from common.wire import schema
 
 POLL_S = 0.2          # longest block on a device, so a stop is honoured quickly
@@ -116,12 +116,23 @@ class _DeviceDepth(Source):
 
 class RealSenseDepth(_DeviceDepth):
     """An Intel RealSense camera through ``pyrealsense2`` (z16 depth stream);
-    ``device`` selects a serial number, else the first camera."""
+    ``device`` selects a serial number, else the first camera.  With ``recording``
+    (a ``.bag``, or ``.db3`` as librealsense 2.59 writes them) librealsense plays
+    that file in real time instead, at its own resolution, intrinsics and depth
+    scale; at its end the source is exhausted, unless ``loop``."""
 
     kind = "realsense"
 
+    def __init__(self, *, recording: str | None = None, loop: bool = False, **settings):
+        super().__init__(**settings)
+        self.recording, self.loop = recording, loop
+        self._playback = None
+        self._paused = False
+
     def open(self) -> None:
         rs = optional_import("pyrealsense2", "pyrealsense2")
+        if self.recording is not None:
+            return self._play(rs)
         ctx = rs.context()
         serials = [d.get_info(rs.camera_info.serial_number) for d in ctx.query_devices()]
         if not serials:
@@ -139,16 +150,50 @@ class RealSenseDepth(_DeviceDepth):
         except RuntimeError as exc:
             raise SourceUnavailable(f"RealSense cannot stream depth {self.width}x{self.height} "
                                     f"at {self.fps} Hz: {exc}") from None
+        self._started(rs, profile)
+
+    def _play(self, rs) -> None:
+        """Open the recording for its stream's settings, then stop: playback starts at
+        the first read, since the gateway opens its source before its zenoh session
+        and real-time playback would drop the frames of that wait (librealsense's
+        pause and resume repeat and reorder frames)."""
+        self._started(rs, self._start_playback())
+        self._pipe.stop()
+        self._paused = True
+
+    def _start_playback(self):
+        # A pipeline and config of its own each time: a restarted one plays nothing.
+        rs = optional_import("pyrealsense2", "pyrealsense2")
+        config = rs.config()
+        config.enable_device_from_file(str(self.recording), repeat_playback=self.loop)
+        self._pipe = rs.pipeline()
+        try:
+            profile = self._pipe.start(config)
+        except RuntimeError as exc:
+            raise SourceUnavailable(f"librealsense cannot play {self.recording}: {exc}") from None
+        self._playback = profile.get_device().as_playback()
+        self._playback.set_real_time(True)
+        return profile
+
+    def _started(self, rs, profile) -> None:
         self._scale = float(profile.get_device().first_depth_sensor().get_depth_scale())
         intr = profile.get_stream(rs.stream.depth).as_video_stream_profile().get_intrinsics()
         self._intr = (float(intr.fx), float(intr.fy), float(intr.ppx), float(intr.ppy))
+        self.width, self.height = int(intr.width), int(intr.height)
         self._rs = rs
         self._last_frame = time.monotonic()
 
     def read(self, wait: Wait) -> list[Outgoing]:
+        if self._paused:
+            self._start_playback()
+            self._paused = False
         try:
             frames = self._pipe.wait_for_frames(int(POLL_S * 1000))
         except RuntimeError:  # a timeout, or the camera went away
+            if (self._playback is not None
+                    and self._playback.current_status() == self._rs.playback_status.stopped):
+                raise SourceExhausted(f"end of the RealSense recording {self.recording}") \
+                    from None
             return self._no_frame()
         t_arrival = time.time()
         depth = frames.get_depth_frame()
