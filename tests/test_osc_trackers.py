@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import socket
+import time
 
 import numpy as np
 import pytest
@@ -132,6 +133,10 @@ def test_the_command_sends_the_replayed_poses(replay_stack):
     try:
         assert wait_until(lambda: all(len(receiver.got(a)) >= 10 for a in ADDRESSES)), \
             procs.logs_text()
+        began = time.monotonic()
+        time.sleep(2.0)
+        rates = {a: sum(began <= t < began + 2.0 for t, _, _ in receiver.got(a)) / 2.0
+                 for a in ADDRESSES}
         with replay_stack.client() as client:
             info = client.info("osc", timeout=5.0)
         assert info["stats"]["poses_sent"] >= 10 and info["stats"]["send_errors"] == 0
@@ -139,5 +144,7 @@ def test_the_command_sends_the_replayed_poses(replay_stack):
         code = procs.stop("osc")
         receiver.close()
     assert code == 0
+    print(f"\n[osc] {min(rates.values()):.1f}-{max(rates.values()):.1f} Hz per tracker address")
+    assert min(rates.values()) >= 25.0   # every tracker at the replay's 30 poses/s
     for a in ADDRESSES:
         assert all(len(args) == 3 and np.isfinite(args).all() for _, _, args in receiver.got(a))
