@@ -1,7 +1,7 @@
 """RealSense recordings through the real librealsense (pyrealsense2): a recording
 written with its software device and recorder from synthetic depth frames,
-played by the gateway pixel for pixel, and a camera of other intrinsics than a
-Kinect's tracked end to end."""
+played by the gateway pixel for pixel, and cameras of other intrinsics than a
+Kinect's (a D415 at 640x480, a D435 at 848x480) tracked end to end."""
 from __future__ import annotations
 
 import dataclasses
@@ -33,8 +33,10 @@ from stack import STACK_DB_CLIPS, synth_recording
 
 ROOT = Path(__file__).resolve().parent.parent
 HANG_BOUND_S = 45.0
-# A RealSense D415's depth stream at 640x480: not a Kinect's focal length or centre.
-D415 = Intrinsics(width=640, height=480, fx=604.8, fy=604.6, cx=321.7, cy=243.1)
+# RealSense depth streams: a D415's at 640x480 (not a Kinect's focal length or centre)
+# and a D435's at 848x480 (a 90° wide view).
+CAMERAS = {"D415": Intrinsics(width=640, height=480, fx=604.8, fy=604.6, cx=321.7, cy=243.1),
+           "D435": Intrinsics(width=848, height=480, fx=421.0, fy=421.0, cx=423.5, cy=239.5)}
 
 
 def write_db3(path: Path, images: list[np.ndarray], intr: Intrinsics, scale: float,
@@ -101,18 +103,20 @@ def test_the_gateway_plays_a_recording_pixel_for_pixel(tmp_path):
     assert got[-1].t - got[0].t == pytest.approx((len(got) - 1) / 30, abs=0.3)
 
 
-def test_a_realsense_camera_of_its_own_intrinsics_is_tracked_end_to_end(tmp_path):
+@pytest.mark.parametrize("camera", sorted(CAMERAS))
+def test_a_realsense_camera_of_its_own_intrinsics_is_tracked_end_to_end(tmp_path, camera):
+    intr = CAMERAS[camera]
     data = config.data_dir()
     motion = load_motion(resolve_bvh(DEFAULT_CLIP, data))
     start = float(motion.times[0])
     rig = SyntheticRig(motion, BodyModel.load("render", data=data), seed=3, bvh_start=start,
                        bvh_end=start + 4.0, t0=0.0,
-                       settings=RigSettings(width=D415.width, height=D415.height,
-                                            intrinsics=D415, encoding="u16"))
+                       settings=RigSettings(width=intr.width, height=intr.height,
+                                            intrinsics=intr, encoding="u16"))
     n = 90
     rendered = [rig.frame(k) for k in range(n)]
-    write_db3(tmp_path / "d415.db3", [d.image_u16() for d, _ in rendered], D415, 0.001)
-    source = RealSenseDepth(recording=str(tmp_path / "d415.db3"), sensor="d415", device=None,
+    write_db3(tmp_path / "cam.db3", [d.image_u16() for d, _ in rendered], intr, 0.001)
+    source = RealSenseDepth(recording=str(tmp_path / "cam.db3"), sensor="cam", device=None,
                             width=640, height=480, fps=30, encoding="u16", latency_s=0.0)
     source.open()
     played = []
@@ -125,8 +129,8 @@ def test_a_realsense_camera_of_its_own_intrinsics_is_tracked_end_to_end(tmp_path
     finally:
         source.close()
     got = played[0].intrinsics()
-    assert len(played) == n and (got.width, got.height) == (D415.width, D415.height)
-    assert (got.fx, got.fy, got.cx, got.cy) == pytest.approx((D415.fx, D415.fy, D415.cx, D415.cy))
+    assert len(played) == n and (got.width, got.height) == (intr.width, intr.height)
+    assert (got.fx, got.fy, got.cx, got.cy) == pytest.approx((intr.fx, intr.fy, intr.cx, intr.cy))
     db = PoseDatabase.build(data, clips=STACK_DB_CLIPS, progress=False)
     live = LiveTracker("trk", tracker_factory(motion.skeleton, db, "hdbi", data))
     bundles = [b for k in range(n) for b in rig.imu_until(rig.frame_time(k))]
@@ -137,11 +141,12 @@ def test_a_realsense_camera_of_its_own_intrinsics_is_tracked_end_to_end(tmp_path
             live.on_imu("fusepose/imu/body0", bundles[b], bundles[b].t)
             b += 1
         # the recording's frame, on the rig's clock (stamps are the playback's arrival)
-        poses.append(live.on_depth("fusepose/depth/d415", dataclasses.replace(frame, t=t), t))
+        poses.append(live.on_depth("fusepose/depth/cam", dataclasses.replace(frame, t=t), t))
     truth = [truth for _, truth in rendered]
     tracked = [(p, tr) for p, tr in zip(poses, truth) if p.state == "tracking"]
     assert len(tracked) >= 0.7 * n
     cam, _ = joint_errors(np.stack([p.position for p, _ in tracked]),
                           np.stack([tr.position for _, tr in tracked]))
-    print(f"\n[realsense] D415 640x480: {cam.mean() * 1000:.1f} mm over {len(tracked)} frames")
+    print(f"\n[realsense] {camera} {intr.width}x{intr.height}: {cam.mean() * 1000:.1f} mm "
+          f"over {len(tracked)} frames")
     assert cam.mean() < 0.08

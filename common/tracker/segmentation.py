@@ -43,7 +43,8 @@ class SegmentParams:
     max_jump: float = 0.10        # m, largest depth step between neighbours of one component
     min_person_px: int = 300      # smaller largest component = nobody there
     min_plane_frac: float = 0.10  # of the image: smaller planes are not room surfaces
-    max_behind_frac: float = 0.02  # of a plane's inliers may lie behind it (noise)
+    max_behind_frac: float = 0.05  # of a plane's inliers may lie behind it: noise, and the room
+                                   #   seen past a wall's edge (a doorway; a wide lens)
     max_planes: int = 3           # 0 = no room model (only the component test)
     ransac_iters: int = 200
     ransac_points: int = 4000     # random subset that scores the hypotheses
