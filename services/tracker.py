@@ -53,10 +53,10 @@ from common.skeleton import Skeleton
 from common.tracker.database import DatabaseError, PoseDatabase
 from common.tracker.drift import DriftParams
 from common.tracker.factory import TrackerBuildError, calibrating_factory, tracker_factory
-from common.tracker.live import LiveSettings, LiveSettingsError, LiveTracker
+from common.tracker.live import LiveSettings, LiveSettingsError, LiveTracker, process_figures
 from common.tracker.pipeline import TrackerSettings
 from common.tracker.variants import DEFAULT_VARIANT, NAMES as VARIANTS
-from common.tracker.warm_up import warm_up
+from common.tracker.warm_up import compile_first, compiled_stamp, warm_up
 from common.wire import schema
 
 log = logging.getLogger("fusepose.tracker")
@@ -264,10 +264,17 @@ def _setup(args: argparse.Namespace):
                                                      tracker_settings))
     except TrackerBuildError as exc:
         raise TrackerSetupError(str(exc)) from None
+    spec = {"actor": None if actor is None else actor.to_meta(), "db": args.db,
+            "variant": args.variant, "data": str(data), "drift": bool(args.drift_correction)}
+    stamp = compiled_stamp(config.cache_dir(), f"{args.variant} {actor is None}")
+    if steps.run("compile", "compiling the kernels in a child process (first start)",
+                 lambda: compile_first(stamp, compile_child, spec)):
+        log.info("set-up: kernels compiled into numba's cache")
     warm = steps.run("warm_up", "warm-up (compiling every kernel)",
                      lambda: warm_up(make, data, calibrating=calibrating))
-    log.info("warm-up: %d frames tracked (%s): every kernel compiled", warm.frames,
-             ", ".join(f"{k} {v}" for k, v in sorted(warm.states.items())))
+    log.info("warm-up: %d frames tracked (%s): every kernel compiled; RSS %s MB", warm.frames,
+             ", ".join(f"{k} {v}" for k, v in sorted(warm.states.items())),
+             process_figures()["rss_mb"])
     live = LiveTracker(name, make, settings, calibrating=calibrating)
     summary = {"variant": args.variant, "actor": actor_source,
                "actor_skeleton": make.actor.to_meta(), "database": len(db),
@@ -276,6 +283,20 @@ def _setup(args: argparse.Namespace):
                "drift_correction": bool(args.drift_correction),
                "setup_s": steps.seconds, "warm_up": warm.to_info()}
     return name, keys, zconfig, live, summary
+
+
+def compile_child(spec: dict) -> None:
+    """The child of ``compile_first``: the tracker's factory built again from ``spec``
+    and warmed up, which fills numba's on-disk cache."""
+    data = Path(spec["data"])
+    db = load_database(spec["db"], data)
+    settings = TrackerSettings(drift=DriftParams() if spec["drift"] else None)
+    if spec["actor"] is None:
+        calibrating = calibrating_factory(db, spec["variant"], data, settings)
+        warm_up(calibrating.factory, data, calibrating=calibrating)
+    else:
+        warm_up(tracker_factory(Skeleton.from_meta(spec["actor"]), db, spec["variant"], data,
+                                settings), data)
 
 
 class SetupSteps:

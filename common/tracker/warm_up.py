@@ -11,6 +11,9 @@ compiled for the next start, which then takes about a second here.
 """
 from __future__ import annotations
 
+import hashlib
+import multiprocessing
+import sys
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -74,3 +77,33 @@ def warm_up(make: TrackerFactory, data: Path, seconds: float = WARM_UP_SECONDS,
     if calibrating is not None and window.frames:
         calibrate(window.frames, calibrating.body, calibrating.template, rig.intr, _ONE_STEP)
     return WarmUpReport(sum(states.values()), dict(states), time.perf_counter() - began)
+
+
+# --- compiling in a child process ------------------------------------------------------
+
+def compiled_stamp(cache: Path, tag: str) -> Path:
+    """The file that says this machine's numba cache holds what a warm-up of ``tag``
+    compiles: keyed by the sources of the compiled code, numba's and Python's version."""
+    import numba
+    digest = hashlib.sha1(f"{numba.__version__} {sys.version} {tag}".encode())
+    root = Path(__file__).resolve().parent.parent
+    for path in sorted((*root.glob("kernels/*.py"), *root.glob("tracker/*.py"))):
+        digest.update(path.read_bytes())
+    return cache / f"compiled-{digest.hexdigest()[:16]}.stamp"
+
+
+def compile_first(stamp: Path, target, *args) -> bool:
+    """On a cold numba cache (no ``stamp``), run ``target(*args)`` (a warm-up) in a
+    child process first: it compiles every kernel into the on-disk cache, and the
+    compiler's memory (LLVM keeps 100-150 MB) goes with the child, so this process
+    then loads compiled code only.  Returns whether it ran; a failed child is no
+    error (this process then compiles as before)."""
+    if stamp.exists():
+        return False
+    child = multiprocessing.get_context("spawn").Process(target=target, args=args,
+                                                         name="fusepose-compile")
+    child.start()
+    child.join()
+    if child.exitcode == 0:
+        stamp.touch()
+    return True
