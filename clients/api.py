@@ -27,6 +27,7 @@ import zenoh
 from common.net.service import Inbox, subscribe
 from common.net.transport import (DEFAULT_PREFIX, Keys, TransportError, add_zenoh_args,
                                   alive_services, check_name, config_from_args, query_json)
+from common.prediction import extrapolate
 from common.skeleton import JOINTS, PARENTS
 from common.wire import schema
 
@@ -86,6 +87,25 @@ class Pose:
     def rotations(self) -> np.ndarray:
         """(J, 4) global joint orientations in camera space, w x y z."""
         return self.message.rotation
+
+    @property
+    def velocity(self) -> np.ndarray | None:
+        """(J, 3) joint velocities, m/s (None from trackers that do not send them, and for
+        a pose with no pose of its tracker shortly before)."""
+        return self.message.velocity
+
+    def predict(self, seconds: float) -> tuple[np.ndarray, np.ndarray]:
+        """(positions (J, 3), rotations (J, 4)) ``seconds`` after the capture, at the
+        joints' constant velocities (``common.prediction``): for a display time later
+        than the frame's.  Without velocities, the pose as it is."""
+        m = self.message
+        if m.velocity is None or m.angular_velocity is None:
+            return m.position.copy(), m.rotation.copy()
+        return extrapolate(m.position, m.rotation, m.velocity, m.angular_velocity, seconds)
+
+    def predicted_at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The pose predicted at time ``t`` on the capture clock (``t - self.t`` ahead)."""
+        return self.predict(t - self.message.t)
 
     def position_of(self, joint: str) -> np.ndarray:
         return self.message.position[self._index(joint)]

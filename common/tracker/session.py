@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import time
 
+from common.prediction import joint_velocities, smoothed
 from common.skeleton import JOINTS, PARENTS
 from common.tracker.calibrating import Calibrating
 from common.tracker.imu_sync import ImuBuffer
@@ -31,6 +32,8 @@ class TrackingSession:
         self.imu = ImuBuffer()
         self._clock = clock
         self._seq = 0
+        self._previous: tuple | None = None   # (positions, rotations, t) of the last pose
+        self._rates: tuple | None = None      # its (velocity, angular velocity)
 
     def on_imu(self, bundle: schema.ImuBundle) -> None:
         self.imu.add(bundle.t, bundle.names, bundle.quat, bundle.ok)
@@ -64,11 +67,25 @@ class TrackingSession:
         return self.message(result, stamp), result
 
     def message(self, result: TrackResult, stamp: float) -> schema.PoseMessage:
+        """The pose message of ``result``, with the joints' velocities from the pose
+        before when there is one (not across a lost pose or a gap)."""
+        rates = None
+        if result.state == "lost":
+            self._previous = None
+        else:
+            if self._previous is not None:
+                rates = joint_velocities(*self._previous, result.positions, result.rotations,
+                                         stamp)
+                rates = smoothed(self._rates, rates)
+            self._previous = (result.positions, result.rotations, stamp)
+        self._rates = rates
         msg = schema.PoseMessage(
             type="pose", source=self.source, seq=self._seq, t=stamp, t_pub=self._clock(),
             joints=JOINTS, parents=PARENTS, position=result.positions,
             rotation=result.rotations, state=result.state, lookup=result.lookup,
-            visibility=result.visibility, energy=result.energy, imu_missing=result.imu_missing)
+            visibility=result.visibility, energy=result.energy, imu_missing=result.imu_missing,
+            velocity=None if rates is None else rates[0],
+            angular_velocity=None if rates is None else rates[1])
         self._seq += 1
         return msg
 

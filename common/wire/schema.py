@@ -333,7 +333,11 @@ class PoseMessage:
     """A tracked ("pose") or ground-truth ("truth") skeleton pose in camera
     space: ``position`` (J, 3) metres, ``rotation`` (J, 4) global w x y z.
     ``in_view`` is required for truth and None for pose.  ``imu_missing`` (pose,
-    optional: older senders have none) names the IMUs the frame was tracked without."""
+    optional: older senders have none) names the IMUs the frame was tracked without.
+    ``velocity`` (J, 3) m/s and ``angular_velocity`` (J, 3) rad/s (pose, optional: None
+    from older senders and where the tracker has no previous frame) are each joint's
+    rate of change in camera space, the angular one a global rotation vector, for
+    clients that extrapolate (``clients.api.Pose.predict``)."""
     type: str
     source: str
     seq: int
@@ -349,6 +353,8 @@ class PoseMessage:
     energy: float | None = None
     in_view: float | None = None
     imu_missing: tuple[str, ...] = ()
+    velocity: np.ndarray | None = None
+    angular_velocity: np.ndarray | None = None
 
     def __post_init__(self):
         _coerce(self, "type", _as_choice, POSE_TYPES, "wrong-message-type")
@@ -376,6 +382,12 @@ class PoseMessage:
             _coerce(self, "imu_missing", _as_names)
         else:
             object.__setattr__(self, "imu_missing", ())
+        for name in ("velocity", "angular_velocity"):
+            if getattr(self, name) is not None:
+                if self.type == "truth":
+                    raise SchemaError("bad-value", f"PoseMessage.{name} belongs to poses only")
+                _coerce(self, name, _as_rows, 3, n)
+                _read_only(getattr(self, name))
 
     def to_map(self) -> dict:
         m = {"v": SCHEMA_VERSION, "type": self.type, "source": self.source, "seq": self.seq,
@@ -387,6 +399,9 @@ class PoseMessage:
             m["in_view"] = self.in_view
         elif self.imu_missing:
             m["imu_missing"] = list(self.imu_missing)
+        for name in ("velocity", "angular_velocity"):
+            if getattr(self, name) is not None:
+                m[name] = getattr(self, name).ravel().tolist()
         return m
 
 
@@ -474,6 +489,8 @@ def _pose_from_map(m: dict) -> PoseMessage:
         fields["in_view"] = _field(m, "in_view")
     else:
         fields["imu_missing"] = m.get("imu_missing", ())
+        fields["velocity"] = m.get("velocity")
+        fields["angular_velocity"] = m.get("angular_velocity")
     return PoseMessage(**fields)
 
 
