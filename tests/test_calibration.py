@@ -235,3 +235,25 @@ def test_live_tracker_calibrates_on_a_thread_and_switches(small_db, shaped):
     assert info["girth"] == pytest.approx(estimate["girth"], abs=1e-4)
     live.recalibrate()   # the calibrate queryable: collecting again, the estimate tracking
     assert live.info()["state"] == "calibrating" and cal.state == "collecting"
+
+
+def test_with_nobody_in_view_the_calibration_gives_up_and_the_template_stays(body, template):
+    from types import SimpleNamespace
+
+    from common.tracker.calibrating import Calibrating
+
+    def never(result):
+        raise AssertionError("no estimate without frames")
+
+    template_trackers = object()
+    cal = Calibrating(body, template, template_trackers, never,
+                      CalibrationParams(seconds=1.0, give_up_s=2.0))
+    lost = SimpleNamespace(state="lost", params=None, visibility={},
+                           trace=SimpleNamespace(segmentation=None))
+    for k in range(70):   # 2.3 s of frames in which nobody is seen
+        assert cal.step(None, k / 30, lost, None, 0.001) is None
+    assert cal.state == "failed" and not cal.active
+    assert "0 frames showed the whole body" in cal.error
+    assert cal.factory is template_trackers and cal.snapshot()["estimate"] is None
+    cal.restart()
+    assert cal.state == "collecting" and cal.error is None
