@@ -193,6 +193,8 @@ def run(svc: Service, live: LiveTracker, name: str, figures: ServiceFigures) -> 
             else live.idle(time.time())
         if msg is not None:
             pub.put(schema.encode(msg))
+            if got is not None:
+                live.sent(time.time())
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

@@ -29,7 +29,7 @@ from typing import Callable
 import numpy as np
 
 from common.camera import Intrinsics, kinect_v1
-from common.net.service import LatencyWindow, RateMeter
+from common.net.service import LatencyWindow, RateMeter, Timings
 from common.sensors import IMU_NAMES
 from common.tracker.calibrating import Calibrating
 from common.tracker.clock import StreamClocks
@@ -158,6 +158,8 @@ class LiveFigures:
         self.rate = RateMeter()
         self.capture_to_publish = LatencyWindow()
         self.receive_to_publish = LatencyWindow()
+        # One frame's way through this host, step by step (docs/tracker_service.md).
+        self.frame_way = Timings()
         self.stages = StageStats()
 
     def count(self, what: str, n: int = 1) -> None:
@@ -198,6 +200,7 @@ class LiveFigures:
                 "pose_rate_hz": round(self.rate.rate(), 3),
                 "capture_to_publish": self.capture_to_publish.snapshot(),
                 "receive_to_publish": self.receive_to_publish.snapshot(),
+                "frame_way_ms": self.frame_way.snapshot(),
                 "stages_ms": self.stages.snapshot(),
                 "frames_tracked": counts.get("frames_tracked", 0),
                 "imu_bundles": counts.get("imu_bundles", 0),
@@ -231,6 +234,8 @@ class LiveTracker:
         self.idle_policy = IdlePolicy(settings)
         self.figures = LiveFigures()
         self._newest_imu: tuple[float, float] | None = None  # (its stamp, stamp on our clock)
+        self._clock = clock
+        self._tracked_at: float | None = None   # when the newest depth pose was made
 
     @property
     def tracker(self) -> Tracker:
@@ -253,6 +258,7 @@ class LiveTracker:
             self.intrinsics = intr
             self.figures.count("tracker_rebuilds")
         t_local = self.times.local(key, frame.t, t_recv)
+        t_start = self._clock()
         # The session pairs IMU readings on the frame's t: give it the frame on our
         # clock; the pose keeps the sender's stamp (DESIGN §5: the capture time).
         try:
@@ -267,7 +273,19 @@ class LiveTracker:
             return None
         self.idle_policy.last_depth = t_recv
         self.figures.pose(msg, result, t_recv)
+        way = self.figures.frame_way
+        way.add("capture_to_receive", t_recv - frame.t)   # raw stamps, as capture_to_publish
+        way.add("receive_to_start", t_start - t_recv)
+        self._tracked_at = self._clock()
+        way.add("tracking", self._tracked_at - t_start)
         return msg
+
+    def sent(self, t_sent: float) -> None:
+        """The pose of the frame ``on_depth`` just tracked left for the wire at
+        ``t_sent``: its encoding and publishing, the last step of its way here."""
+        if self._tracked_at is not None:
+            self.figures.frame_way.add("encode_and_put", t_sent - self._tracked_at)
+            self._tracked_at = None
 
     def idle_wait(self, now: float) -> float:
         """Seconds until ``idle`` may have a pose to publish."""
