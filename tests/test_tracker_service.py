@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 import threading
 from collections import Counter
 
@@ -235,6 +236,20 @@ def test_info_counts_what_happened(tracked, messages):
     assert info["state"] == poses[-1].state
     assert info["process"]["rss_mb"] > 0
     assert info["imu_heading_offsets_deg"] is None   # the drift correction is opt-in
+    way = info["frame_way_ms"]                        # every tracked frame's steps
+    assert set(way) == {"capture_to_receive", "receive_to_start", "tracking"}
+    assert all(w["n"] == len(poses) for w in way.values())
+
+
+def test_the_encode_and_put_step_is_timed_once_per_tracked_frame(make_tracker, messages):
+    live = LiveTracker("trk", make_tracker)
+    key, t_recv, frame = next(m for m in messages if isinstance(m[2], schema.DepthFrame))
+    live.sent(t_recv)                                  # nothing tracked yet: nothing timed
+    assert "encode_and_put" not in live.info()["frame_way_ms"]
+    live.on_depth(key, frame, t_recv)
+    live.sent(time.time())
+    live.sent(time.time())                             # a second call has no frame to time
+    assert live.info()["frame_way_ms"]["encode_and_put"]["n"] == 1
 
 
 def test_the_drift_correction_reports_its_offsets(small_db, data, messages):
