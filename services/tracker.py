@@ -175,10 +175,11 @@ class ServiceFigures:
         return figures
 
 
-def run(svc: Service, live: LiveTracker, name: str, figures: ServiceFigures) -> None:
-    depth = svc.subscribe(svc.keys.depth("*"), capacity=DEPTH_KEYS, decode=schema.decode_depth,
-                          per_key=True)
-    imu = svc.subscribe(svc.keys.imu("*"), capacity=IMU_INBOX, decode=schema.decode_imu)
+def run(svc: Service, live: LiveTracker, name: str, figures: ServiceFigures,
+        camera: str = "*", body: str = "*") -> None:
+    depth = svc.subscribe(svc.keys.depth(camera), capacity=DEPTH_KEYS,
+                          decode=schema.decode_depth, per_key=True)
+    imu = svc.subscribe(svc.keys.imu(body), capacity=IMU_INBOX, decode=schema.decode_imu)
     pub = svc.publisher(svc.keys.pose(name))
     requests = CalibrationRequests()
     svc.serve_json(svc.keys.calibrate(name), requests.answer)
@@ -204,6 +205,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     "capture time and publishes poses on {prefix}/pose/{id}.")
     p.add_argument("--id", default=DEFAULT_ID,
                    help=f"tracker name: pose/calibrate/info/alive key (default: {DEFAULT_ID})")
+    p.add_argument("--camera", default="*", metavar="SENSOR",
+                   help="the depth camera to track ({prefix}/depth/SENSOR; default: every one "
+                        "under the prefix); with several persons, one tracker per camera")
+    p.add_argument("--body", default="*", metavar="SENSOR",
+                   help="the IMU set to pair with it ({prefix}/imu/SENSOR; default: every one)")
     p.add_argument("--variant", choices=VARIANTS, default=DEFAULT_VARIANT,
                    help=f"tracker variant (default: {DEFAULT_VARIANT}; dense is the most "
                         "accurate, at 80-125 frames/s against the 120 frames/s budget; "
@@ -240,6 +246,9 @@ def _setup(args: argparse.Namespace):
     tracker factory and the warm-up that compiles every kernel (each step logged and
     timed, so a slow first start says why)."""
     name = check_name("--id", args.id)
+    for option, value in (("--camera", args.camera), ("--body", args.body)):
+        if value != "*":
+            check_name(option, value)
     keys = Keys(args.prefix)
     zconfig = config_from_args(args)
     try:
@@ -278,7 +287,8 @@ def _setup(args: argparse.Namespace):
              ", ".join(f"{k} {v}" for k, v in sorted(warm.states.items())),
              process_figures()["rss_mb"])
     live = LiveTracker(name, make, settings, calibrating=calibrating)
-    summary = {"variant": args.variant, "actor": actor_source,
+    summary = {"variant": args.variant, "camera": args.camera, "body": args.body,
+               "actor": actor_source,
                "actor_skeleton": make.actor.to_meta(), "database": len(db),
                "depth_timeout_s": settings.depth_timeout_s, "imu_only_hz": settings.imu_only_hz,
                "trust_clocks": settings.trust_clocks,
@@ -337,7 +347,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         with Service("tracker", name, zconfig, keys.prefix, info_fn=figures,
                      summary=summary) as svc:
-            run(svc, live, name, figures)
+            run(svc, live, name, figures, args.camera, args.body)
         log.info("tracker %s stopped: %s", name, svc.stop_reason)
         return 0
     except ServiceStopped:

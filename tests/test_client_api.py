@@ -96,3 +96,24 @@ def test_bad_options_raise_a_readable_error():
 def test_the_skeleton_is_known_before_any_pose():
     joints, parents = PoseClient.skeleton()
     assert joints[0] == "Hips" and len(joints) == len(parents) == 23 and parents[0] == -1
+
+
+def test_a_tracker_tracks_only_the_camera_it_is_given(replay_stack):
+    """--camera/--body pick one person's sensors under a shared prefix (DESIGN §4 ids)."""
+    procs = replay_stack.procs
+    mine = ("trk-cam", "--camera", "kinect0", "--body", "body0")
+    other = ("trk-none", "--camera", "kinect9", "--body", "body9")
+    for name, *options in (mine, other):
+        procs.start(name, "tracker", "--id", name, *options, "--db", str(replay_stack.db),
+                    "--actor-from", str(replay_stack.recording))
+    try:
+        with replay_stack.client() as client:
+            tracked = wait_until(lambda: (client.info("trk-cam", timeout=0.5) or {}).get(
+                "stats", {}).get("frames_tracked", 0) > 30, timeout=2 * HANG_BOUND_S)
+            assert tracked, procs.logs_text()
+            info = wait_until(lambda: client.info("trk-none", timeout=0.5))
+            assert info["stats"]["frames_tracked"] == 0
+            assert info["config"]["camera"] == "kinect9"
+    finally:
+        for name, *_ in (mine, other):
+            procs.stop(name)
