@@ -41,7 +41,7 @@ SEQUENCES = (
     ("d6_sideways", "cmu_mb/06/06_08.bvh.gz", 0.0, 2.8, "frontal"),
     ("d6_circle", "cmu_mb/03/03_03.bvh.gz", 0.0, 20.0, "turning"),
 )
-VARIANTS = ("hdb", "odb", "idb", "depth", "imu", "hdbi", "hdbr")
+VARIANTS = ("hdb", "odb", "idb", "depth", "imu", "hdbi", "hdbr", "dense")
 SEED = 2013
 TURNED_DEG = 45.0
 MARGIN_S = 1.0  # paper protocol: frames this close to a benchmark window stay out

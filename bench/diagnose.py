@@ -116,11 +116,13 @@ def frame_row(model, result, truth: schema.PoseMessage) -> dict:
     trace = result.trace
     xt = truth_params(truth)
     vis, obs = trace.visibility, trace.observation
-    e_truth = energy(model, xt, vis.model_vertices, obs, vis.surface).value
-    e_final = energy(model, result.params, vis.model_vertices, obs, vis.surface).value
+    # The sparse energy (Eq. 3-5); a dense frame keeps no sparse observation.
+    truth_lower = float("nan") if obs is None else float(
+        energy(model, xt, vis.model_vertices, obs, vis.surface).value
+        < energy(model, result.params, vis.model_vertices, obs, vis.surface).value)
     head_t = heading_deg(model, xt)
     row = {"which": trace.which, "lookup": result.lookup,
-           "truth_lower": e_truth < e_final,
+           "truth_lower": truth_lower,
            "head_db": angle_gap(heading_deg(model, trace.x_db), head_t),
            "head_final": angle_gap(heading_deg(model, result.params), head_t),
            "reach": joint_error(model, xt, truth)}

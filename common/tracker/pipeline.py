@@ -38,7 +38,7 @@ from common.tracker.drift import SENSOR_PARTS, DriftParams, HeadingCorrection
 from common.tracker.energy import Observation, observe, orientation_targets
 from common.tracker.features import SENSOR_ROWS, heading_of
 from common.tracker.fusion import FusionResult, fuse, fuse_dense
-from common.tracker.geodesic import Extrema, geodesic_extrema
+from common.tracker.geodesic import N_EPS, Extrema, geodesic_extrema
 from common.tracker.imu_sync import ImuSample
 from common.tracker.optimize import Solver, SolverParams
 from common.tracker.orientation import RootOrientation, torso_front
@@ -197,9 +197,12 @@ class Tracker:
         clock.lap("segment")
         if seg.n < self.settings.min_points:
             return self._lost(FrameTrace(seg.n, timings_ms=clock.laps_ms()))
-        # 2 geodesic extrema
-        ext = geodesic_extrema(seg.mask, seg.points, n_extrema=self.settings.n_extrema)
-        obs = observe(seg.points, ext.points, n_extrema=self.settings.n_extrema)
+        # 2 geodesic extrema: the sparse energy's n_extrema, the lookup's first five else
+        # (each extremum depends only on those before it, so the five are the same)
+        sparse = var.generative == "sparse"
+        n_ext = self.settings.n_extrema if sparse else N_EPS
+        ext = geodesic_extrema(seg.mask, seg.points, n_extrema=n_ext)
+        obs = observe(seg.points, ext.points, n_extrema=n_ext) if sparse else None
         clock.lap("extrema")
         # 3 global orientation: the root IMU after t0, the torso plane before
         if aligned:
@@ -222,7 +225,7 @@ class Tracker:
             x_db[3:6] = x_s[3:6] = _root_angles(hips)
         clock.lap("lookup")
         # 5 visibility model in X^DB
-        v = self.vis_model.evaluate(x_db, model_extrema=var.generative == "sparse")
+        v = self.vis_model.evaluate(x_db, sparse=sparse)
         x_db[0:3] += _centroid_shift(seg.centroid, v.depth_centroid)
         if var.fixed_correspondences or not aligned:
             # Baak et al.: fixed correspondences, every parameter active.

@@ -23,7 +23,7 @@ from common.tracker.energy import PoseModel, check_params
 from common.tracker.geodesic import Extrema, extrema_from_depth
 
 ZNEAR = 0.1  # m, as common.render
-# What evaluate(..., model_extrema=False) leaves in place of C_X^M's extrema.
+# What evaluate(..., sparse=False) leaves in place of C_X^M's extrema.
 NO_EXTREMA = Extrema(np.zeros(0, np.int32), np.zeros((0, 3)), np.zeros(0, np.int32),
                      np.full(5, np.nan), np.zeros(0), -1)
 
@@ -40,7 +40,8 @@ class Visibility:
     part_visibility: dict         # part -> V_b (Eq. 2)
     visible_parts: tuple          # B_vis = {b : V_b > τ3}, in PARTS order
     active: np.ndarray            # (A,) int32 X_act = ∪_{b ∈ B_vis} X_b, sorted
-    depth: np.ndarray             # (H, W) virtual depth image I_X, metres, 0 = empty
+    depth: np.ndarray | None      # (H, W) virtual depth image I_X, metres, 0 = empty
+                                  #   (None when evaluated for the dense stage)
     depth_centroid: np.ndarray    # (3,) mean camera-space point of I_X (NaN when empty)
     extrema: Extrema              # first M geodesic extrema of ``depth``
     model_vertices: np.ndarray    # (≤M,) int32 C_X^M: extrema -> vertices, visible parts only
@@ -93,9 +94,12 @@ class VisibilityModel:
         return np.unique(np.concatenate(chosen)).astype(np.int32) if chosen \
             else np.zeros(0, np.int32)
 
-    def evaluate(self, params, model_extrema: bool = True) -> Visibility:
-        """Render the mesh in pose ``params`` and derive C_X, V_b, B_vis, X_act, I_X and C_X^M
-        (without ``model_extrema`` no C_X^M: empty extrema and model vertices)."""
+    def evaluate(self, params, sparse: bool = True) -> Visibility:
+        """Render the mesh in pose ``params`` and derive C_X, V_b, B_vis, X_act, I_X and C_X^M.
+
+        Without ``sparse`` only what the dense stage reads (C_X, V_b, B_vis, X_act and
+        I_X's centroid): no C_X^M (empty extrema and model vertices), no searched
+        surface (empty) and no copy of I_X (``depth`` None)."""
         clock = [time.perf_counter()]
         params = check_params(params).copy()
         verts = self.pose.skin(params)
@@ -107,12 +111,16 @@ class VisibilityModel:
                           ZNEAR, self.depth_tol, self.part_of, self._visible, self._part_seen)
         share = self._part_seen / self.part_sizes
         part_ok = share > self.tau3
-        surface_ring(self._visible, self.part_of, part_ok, self.tris, self._state, self._ring)
-        visible, surface_mask, depth = self._visible.copy(), self._ring.copy(), out.depth.copy()
         centroid = np.empty(3)
-        depth_centroid(depth, float(i.fx), float(i.fy), float(i.cx), float(i.cy), centroid)
+        depth_centroid(out.depth, float(i.fx), float(i.fy), float(i.cx), float(i.cy), centroid)
+        visible, depth = self._visible.copy(), out.depth.copy() if sparse else None
+        if sparse:
+            surface_ring(self._visible, self.part_of, part_ok, self.tris, self._state, self._ring)
+            surface_mask = self._ring.copy()
+        else:
+            surface_mask = np.zeros(len(visible), bool)
         clock.append(time.perf_counter())
-        if model_extrema:
+        if sparse:
             extrema = extrema_from_depth(depth, self.intr, n_extrema=self.n_model_extrema,
                                          **self.extrema_options)
             hit = out.vert_id.reshape(-1)[extrema.pixels]
