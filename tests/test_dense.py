@@ -262,6 +262,18 @@ def test_solve_lowers_the_energy_and_approaches_the_truth(scene):
     assert error(out.params) < 0.5 * error(scene.start)
 
 
+def test_more_iterations_than_the_settings_fit_the_history(scene):
+    """Regression: a solve asked for more iterations than its settings' (the mounting
+    estimate's re-fit asks 6 of a 3-iteration solver) wrote past the history buffer
+    and aborted the process."""
+    solver = DenseSolver(scene.pose, scene.rig.intr)
+    long = solver.solve(scene.start, scene.image, ALL, n_iter=solver.params.n_iter + 5)
+    assert len(long.history) == solver.params.n_iter + 6
+    assert np.all(np.diff(long.history) <= 0)
+    short = solver.solve(scene.start, scene.image, ALL)
+    assert len(short.history) == solver.params.n_iter + 1 and long.energy <= short.energy
+
+
 def test_every_weight_zero_leaves_the_start(scene):
     """With every weight zero the dense stage is the lookups alone: the fused pose is the
     start the tie rule picks (X^DB), as documented in docs/tracker_stages.md."""

@@ -278,11 +278,12 @@ class DenseSolver:
         orient = check_orient(orient)
         has_prior = prior is not None
         prior = self._no_prior if prior is None else check_params(prior)
+        if n_iter + 1 > len(self._history):   # the kernel writes one entry per iteration
+            self._history = np.empty(n_iter + 1)
         energy = kernel.solve(self.model.rig, self.surface, image, orient, prior, has_prior,
                               self._lo, self._hi, self._wrap, self.terms, x, active,
                               int(n_iter), float(self.params.damping), float(self.params.tol),
-                              self.work,
-                              self._history)
+                              self.work, self._history)
         return DenseResult(x, float(energy), float(self._history[0]),
                            dict(zip(TERM_NAMES, self.work.terms.tolist())),
                            self._history[:n_iter + 1].copy(), (time.perf_counter() - t0) * 1e3)
