@@ -54,6 +54,20 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
+def arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The shortest rotation taking unit vector a (3,) onto unit vector b (3,)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    c = _cross(a, b)
+    w = 1.0 + float(np.dot(a, b))
+    if w < 1e-9:  # opposite: a half turn about any perpendicular axis
+        axis = _cross(a, np.array([1.0, 0.0, 0.0]))
+        if np.linalg.norm(axis) < 1e-6:
+            axis = _cross(a, np.array([0.0, 1.0, 0.0]))
+        return from_axis_angle(axis, np.pi)
+    return normalize(np.concatenate([[w], c]))
+
+
 def from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     axis = np.asarray(axis, dtype=np.float64)
     axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)

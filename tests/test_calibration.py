@@ -257,3 +257,41 @@ def test_with_nobody_in_view_the_calibration_gives_up_and_the_template_stays(bod
     assert cal.factory is template_trackers and cal.snapshot()["estimate"] is None
     cal.restart()
     assert cal.state == "collecting" and cal.error is None
+
+
+MOUNT_CLIP = "cmu_mb/05/05_02.bvh.gz"   # held out: a dancer turning, every bone tilting
+
+
+@pytest.fixture(scope="module")
+def strapped(tmp_path_factory):
+    """The same 7 s with the IMUs on their nominal mounts (5° off at most) and strapped
+    on up to 45° off (at 90° the template's tracking can swap the legs before the
+    estimate, which then maps a sensor onto the other leg: docs/benchmark.md)."""
+    from common.sim.imu_model import ImuParams
+    data, folder = config.data_dir(), tmp_path_factory.mktemp("mount")
+    out = {}
+    for deg in (5.0, 45.0):
+        out[deg] = folder / f"mount{deg:.0f}.rec"
+        synthesize(resolve_bvh(MOUNT_CLIP, data), out[deg], data=data, seed=11, seconds=7.0,
+                   imu=ImuParams(mount_error_deg=deg), show_progress=False)
+    return out
+
+
+def test_calibration_recovers_the_mounts(small_db, strapped):
+    from common.sensors import BONE_AXIS, IMU_NAMES
+    from common.tracker.mounting import angle_deg, bone_axis_deg
+    runs = {deg: track_recording(rec, small_db, "hdbi", config.data_dir(), actor="estimate")
+            for deg, rec in strapped.items()}
+    meta = RecordingReader(strapped[45.0]).meta
+    truth = np.array(meta["noise"]["imu_realised"]["mount_errors"])
+    est = runs[45.0]["calibration"]["estimate"]
+    mounts = np.array(est["mounts"])
+    whole, axis = angle_deg(mounts, truth), bone_axis_deg(mounts, truth, BONE_AXIS)
+    print(f"\n[mounting] true mounts {np.round(angle_deg(truth, [1.0, 0, 0, 0]))} deg; "
+          f"estimate off by {np.round(whole, 1)}, bone axes {np.round(axis, 1)}; error "
+          f"{runs[5.0]['mean_mm']:.1f} mm (mounts ≤ 5°) -> {runs[45.0]['mean_mm']:.1f} mm")
+    assert set(est["mount_deg"]) == set(IMU_NAMES)
+    trunk_and_legs = [IMU_NAMES.index(n) for n in ("root", "lleg", "rleg")]
+    assert whole[trunk_and_legs].max() < 8.0     # measured 4.8, 3.3, 3.8
+    assert axis.max() < 8.0                      # measured 4.7 at most
+    assert runs[45.0]["mean_mm"] < 1.4 * runs[5.0]["mean_mm"]   # measured 1.20

@@ -153,3 +153,18 @@ def test_swing_twist(qs, rng):
     tw_axis = to_scipy(twist).as_rotvec()
     assert np.allclose(np.cross(tw_axis, axis), 0.0, atol=1e-9)
     assert np.allclose(to_scipy(swing).as_rotvec() @ axis, 0.0, atol=1e-9)
+
+
+def test_arc_is_the_shortest_rotation_onto_the_target(rng):
+    """Against scipy's align_vectors (the rotation of least angle for one pair), and the
+    half turn for opposite vectors."""
+    for _ in range(50):
+        a, b = (v / np.linalg.norm(v) for v in rng.normal(size=(2, 3)))
+        q = quat.arc(a, b)
+        assert np.allclose(quat.rotate(q, a), b, atol=1e-12)
+        expected, _ = Rotation.align_vectors([b], [a])
+        assert same_rotation(q, from_scipy(expected), tol=1e-9)
+    for a in (np.array([1.0, 0, 0]), np.array([0, 0.6, 0.8])):
+        q = quat.arc(a, -a)
+        assert np.allclose(quat.rotate(q, a), -a, atol=1e-12)
+        assert np.isclose(np.degrees(2 * quat.angle_between(q, quat.IDENTITY)), 180.0)

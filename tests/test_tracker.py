@@ -90,14 +90,14 @@ def test_t0_from_another_sensor_when_the_root_is_silent(sensor):
     q_s = quat.mul(quat.conj(a_true), quat.mul(bones, MOUNTS[k]))
     for up in (np.array([0.0, 1.0, 0.0]), None):
         o = RootOrientation(frames=10)
-        for bone, q, h in zip(bones, q_s, hips):
-            o.offer(bone, q, up, sensor, h)
+        for bone, q in zip(bones, q_s):
+            o.offer(bone, q, up, sensor)
         assert quat.angle_between(o.alignment, a_true) < 1e-6
         assert quat.angle_between(o.hips_rotation(o.root_reading(hips[3])), hips[3]) < 1e-6
     # The sensor changed half-way: the frames of the first do not count.
     o = RootOrientation(frames=3)
     assert not o.offer(bones[0], q_s[0], None, "root") and not o.offer(bones[1], q_s[1], None,
-                                                                      sensor, hips[1])
+                                                                      sensor)
     assert not o.calibrated
 
 

@@ -65,42 +65,43 @@ class Calibrating:
         self.error = self.switched_t = None
         self._begin()
 
-    def step(self, tracker: Tracker, t: float, result: TrackResult, depth, scale: float
-             ) -> Tracker | None:
-        """After ``tracker`` tracked a frame (``result``, capture time ``t``): offer it;
-        returns the estimate's tracker once there is one (it took over ``tracker``'s
-        alignment and last pose), else None."""
+    def step(self, tracker: Tracker, t: float, result: TrackResult, depth, scale: float,
+             imu=None) -> Tracker | None:
+        """After ``tracker`` tracked a frame (``result``, capture time ``t``, the raw IMU
+        readings ``imu`` it was given): offer it; returns the estimate's tracker once
+        there is one (it took over ``tracker``'s last pose, and its alignment unless
+        the mounting estimate gave a new one), else None."""
         if self.state == "collecting":
-            self._collect(tracker, t, result, depth, scale)
+            self._collect(tracker, t, result, depth, scale, imu)
         if self.state == "solving":
             return self._take(tracker, t)
         return None
 
-    def _collect(self, tracker, t, result, depth, scale) -> None:
+    def _collect(self, tracker, t, result, depth, scale, imu) -> None:
         seg = result.trace.segmentation
         if seg is not None:
             seg = tracker.segmenter.with_attached(seg)   # the frame just segmented
         usable = result.state != "lost"
         self.window.offer(t, seg, depth, scale, result.params if usable else None,
-                          result.visibility)
+                          result.visibility, imu)
         if self.window.ready:
             self.state = "solving"
-            frames, intr, generation = (self.window.frames, tracker.vis_model.intr,
-                                        self._generation)
+            args = (self.window.frames, tracker.vis_model.intr, tracker.segmenter.up(),
+                    self._generation)
             if self._background:
-                threading.Thread(target=self._solve, args=(frames, intr, generation),
-                                 name="actor-calibration", daemon=True).start()
+                threading.Thread(target=self._solve, args=args, name="actor-calibration",
+                                 daemon=True).start()
             else:
-                self._solve(frames, intr, generation)
+                self._solve(*args)
         elif self.window.failed:
             self.state = "failed"
             self.error = (f"only {len(self.window.frames)} frames showed the whole body in "
                           f"{self.window.elapsed:.0f} s; tracking on the template actor")
 
-    def _solve(self, frames, intr: Intrinsics, generation: int) -> None:
+    def _solve(self, frames, intr: Intrinsics, up, generation: int) -> None:
         began = time.perf_counter()
         try:
-            result = calibrate(frames, self.body, self.template, intr, self.params)
+            result = calibrate(frames, self.body, self.template, intr, self.params, up)
             factory = self._rebuild(result)
             made = (generation, factory, factory(intr), result)
         except Exception as exc:  # noqa: BLE001 - a failed solve leaves the template tracking
@@ -122,6 +123,8 @@ class Calibrating:
         if new.vis_model.intr != tracker.vis_model.intr:   # the camera changed meanwhile
             new = factory(tracker.vis_model.intr)
         new.adopt(tracker)
+        if outcome.mounts is not None:
+            new.use_mounts(outcome.mounts)
         self.factory, self.result, self.state = factory, outcome, "done"
         self.switched_t = t
         return new

@@ -18,7 +18,9 @@ bone's length, so their term is off here.
 The search is a compass search (each ratio in turn up and down by a step,
 kept when the score falls, the step halved each round): the re-fits and the
 pixel counts make the score piecewise constant at the scale of finite
-differences.  See docs/tracker_stages.md, "Actor calibration".
+differences.  The frames' poses re-fitted on the estimate, with the IMU
+readings of the same frames, then give each sensor's mounting rotation
+(common.tracker.mounting).  See docs/tracker_stages.md, "Actor calibration".
 """
 from __future__ import annotations
 
@@ -33,7 +35,9 @@ from common.camera import Intrinsics
 from common.render import new_result, render_into
 from common.skeleton import INDEX, N_PARAMS, PARENTS, Skeleton, fk_reference
 from common.tracker.dense import DenseImage, DenseParams, DenseSolver
+from common.sensors import IMU_BONE_INDEX
 from common.tracker.energy import PoseModel
+from common.tracker.mounting import MountEstimate, estimate_mounts
 from common.tracker.segmentation import Segmentation
 
 RATIOS = ("height", "upper_arm", "forearm", "thigh", "shank", "shoulders", "hips", "spine",
@@ -146,6 +150,8 @@ class CalibrationFrame:
     depth: np.ndarray
     scale: float
     params: np.ndarray
+    imu: np.ndarray | None = None      # (6, 4) the raw IMU readings at t (IMU_NAMES order)
+    imu_ok: np.ndarray | None = None   # (6,) which of them were there
 
 
 class CalibrationWindow:
@@ -158,9 +164,10 @@ class CalibrationWindow:
         self.t_last: float | None = None
 
     def offer(self, t: float, seg: Segmentation | None, depth: np.ndarray, scale: float,
-              params: np.ndarray | None, part_visibility: dict) -> bool:
+              params: np.ndarray | None, part_visibility: dict, imu=None) -> bool:
         """Keep this frame if it is due (spread over the window) and shows the whole body;
-        returns whether it was kept."""
+        returns whether it was kept.  ``imu``: the frame's raw readings (an
+        ``ImuSample``), for the mounting estimate."""
         p = self.params
         if self.t_first is None:
             self.t_first = t
@@ -174,7 +181,9 @@ class CalibrationWindow:
             return False
         self.frames.append(CalibrationFrame(
             t, seg.mask.copy(), seg.points.copy(), seg.pixels.copy(),
-            np.array(depth, copy=True), float(scale), np.array(params, np.float64)))
+            np.array(depth, copy=True), float(scale), np.array(params, np.float64),
+            None if imu is None else np.array(imu.quat, np.float64),
+            None if imu is None else np.array(imu.ok, bool)))
         return True
 
     @property
@@ -203,13 +212,16 @@ class CalibrationResult:
     data_s: float           # the span of data the frames came from
     trials: int             # scores evaluated by the search
     compute_s: float
+    mounts: MountEstimate | None = None   # the IMUs' mounting rotations (None: no IMUs,
+                                          #   or no floor to fix gravity's direction)
 
     def to_info(self) -> dict:
-        return {"actor_skeleton": self.actor.to_meta(), "girth": round(self.girth, 4),
+        info = {"actor_skeleton": self.actor.to_meta(), "girth": round(self.girth, 4),
                 "ratios": {k: round(v, 4) for k, v in self.ratios.items()},
                 "score_start": round(self.score_start, 5), "score": round(self.score, 5),
                 "frames": self.frames, "data_s": round(self.data_s, 2), "trials": self.trials,
                 "compute_s": round(self.compute_s, 2)}
+        return info if self.mounts is None else {**info, **self.mounts.to_info()}
 
 
 def discrepancy(mask: np.ndarray, z: np.ndarray, model_z: np.ndarray, tau: float) -> float:
@@ -260,9 +272,11 @@ class _Trials:
 
 
 def calibrate(frames: list[CalibrationFrame], body: BodyModel, template: Skeleton,
-              intr: Intrinsics, params: CalibrationParams = CalibrationParams()
-              ) -> CalibrationResult:
-    """The actor whose fitted body best explains ``frames`` (module doc)."""
+              intr: Intrinsics, params: CalibrationParams = CalibrationParams(),
+              up: np.ndarray | None = None) -> CalibrationResult:
+    """The actor whose fitted body best explains ``frames`` (module doc); with the
+    frames' IMU readings and the floor's normal ``up`` (camera space), also the
+    IMUs' mounting rotations, from the frames' poses re-fitted on that actor."""
     if not frames:
         raise CalibrationError("no frames to calibrate from")
     began = time.perf_counter()
@@ -271,18 +285,32 @@ def calibrate(frames: list[CalibrationFrame], body: BodyModel, template: Skeleto
     # Two re-fits on the template first: the poses settle before ratios are compared.
     _, poses = trial(ratios, [f.params for f in frames])
     start, poses = trial(ratios, poses)
-    ratios, score = _compass_search(trial, ratios, start, poses, params)
+    ratios, score, poses = _compass_search(trial, ratios, start, poses, params)
     return CalibrationResult(
         actor=actor_from_ratios(template, ratios), girth=float(ratios[-1]),
         ratios=dict(zip(RATIOS, ratios.tolist())), score_start=float(start),
         score=float(score), frames=len(frames), data_s=frames[-1].t - frames[0].t,
-        trials=trial.count, compute_s=time.perf_counter() - began)
+        trials=trial.count, compute_s=time.perf_counter() - began,
+        mounts=_mounts(frames, poses, trial.model, up))
+
+
+def _mounts(frames, poses, model: PoseModel, up) -> MountEstimate | None:
+    """The mounting estimate from the frames' readings and their re-fitted poses (the
+    bones' rotations do not depend on the bone lengths, so any actor's model gives
+    them)."""
+    kept = [(f, x) for f, x in zip(frames, poses) if f.imu is not None]
+    if up is None or not kept:
+        return None
+    bones = np.array([model.joints(x)[1][IMU_BONE_INDEX] for _, x in kept])
+    return estimate_mounts(bones, np.array([f.imu for f, _ in kept]),
+                           np.array([f.imu_ok for f, _ in kept]), up)
 
 
 def _compass_search(trial: _Trials, ratios: np.ndarray, score: float, poses: list,
                     params: CalibrationParams) -> tuple[np.ndarray, float]:
     """Each ratio in turn (``_SEARCH_ORDER``) up, else down, by a step while the score
-    falls (up to ``max_moves`` steps), for each step of ``params.steps``."""
+    falls (up to ``max_moves`` steps), for each step of ``params.steps``; the best
+    ratios, their score and the frames' poses re-fitted on them."""
     lo, hi = params.bounds
     for step in params.steps:
         for k in _SEARCH_ORDER:
@@ -299,4 +327,4 @@ def _compass_search(trial: _Trials, ratios: np.ndarray, score: float, poses: lis
                     ratios, score, poses, moved = cand, s, p, True
                 if moved:
                     break   # it went up: no need to try down
-    return ratios, score
+    return ratios, score, poses

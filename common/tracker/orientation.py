@@ -37,18 +37,6 @@ _IMU_UP = np.array([0.0, 0.0, 1.0])
 CALIBRATION_FRAMES = 10
 
 
-def _shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Unit quaternion rotating unit vector a onto unit vector b."""
-    c = np.cross(a, b)
-    w = 1.0 + float(np.dot(a, b))
-    if w < 1e-9:  # opposite: any perpendicular axis
-        axis = np.cross(a, [1.0, 0.0, 0.0])
-        if np.linalg.norm(axis) < 1e-6:
-            axis = np.cross(a, [0.0, 1.0, 0.0])
-        return quat.from_axis_angle(axis, math.pi)
-    return quat.normalize(np.concatenate([[w], c]))
-
-
 def _horizontal(v: np.ndarray, up: np.ndarray) -> np.ndarray:
     h = v - np.dot(v, up) * up
     return h / max(np.linalg.norm(h), 1e-12)
@@ -60,40 +48,38 @@ class RootOrientation:
     def __init__(self, frames: int = CALIBRATION_FRAMES):
         self.frames = frames
         self.alignment: np.ndarray | None = None  # A: IMU frame -> camera space
-        self._samples: list[tuple[np.ndarray, np.ndarray]] = []
-        self._q_x_t0: np.ndarray | None = None
-        self._f_t0: np.ndarray | None = None
+        self._samples: list[tuple[np.ndarray, np.ndarray, str]] = []
 
     @property
     def calibrated(self) -> bool:
         return self.alignment is not None
 
     def offer(self, bone_rot: np.ndarray, q_s: np.ndarray, up: np.ndarray | None,
-              sensor: str = "root", hips_rot: np.ndarray | None = None) -> bool:
+              sensor: str = "root") -> bool:
         """One frontal frame of t0: a sensor's tracked bone rotation (camera space) and its
         reading, the root's (the Hips) unless that one is silent; ``up`` = the floor
-        normal in camera space, if known; ``hips_rot``: the tracked Hips rotation when
-        ``sensor`` is another one.  Every frame of one t0 uses the same sensor.  True
-        once calibrated."""
-        self._samples.append((np.asarray(bone_rot, float), np.asarray(q_s, float),
-                              sensor, hips_rot))
-        if any(s != sensor for _, _, s, _ in self._samples):
+        normal in camera space, if known.  Every frame of one t0 uses the same sensor.
+        True once calibrated."""
+        self._samples.append((np.asarray(bone_rot, float), np.asarray(q_s, float), sensor))
+        if any(s != sensor for _, _, s in self._samples):
             self._samples = self._samples[-1:]      # the sensor changed: start again
         if len(self._samples) < self.frames:
             return False
-        bones = np.array([b for b, _, _, _ in self._samples])
-        q_s = np.array([q for _, q, _, _ in self._samples])
+        bones = np.array([b for b, _, _ in self._samples])
+        q_s = np.array([q for _, q, _ in self._samples])
         mount = MOUNTS[IMU_NAMES.index(sensor)]
         self.alignment = _gravity_alignment(bones, q_s, up, mount) if up is not None \
             else _mean_alignment(bones, q_s, mount)
-        q_root = q_s[0] if sensor == "root" else self.root_reading(self._samples[0][3])
-        self._q_x_t0 = quat.mul(self.alignment, q_root)
-        self._f_t0 = quat.rotate(self.hips_rotation(q_root), _FORWARD)
         self._samples.clear()
         return True
 
+    def align(self, alignment: np.ndarray) -> None:
+        """Take ``alignment`` as A (the mounting estimate's, for corrected readings)."""
+        self.alignment = quat.normalize(np.asarray(alignment, float))
+        self._samples.clear()
+
     def reset(self) -> None:
-        self.alignment = self._q_x_t0 = self._f_t0 = None
+        self.alignment = None
         self._samples.clear()
 
     def sensors_in_camera(self, q_s: np.ndarray) -> np.ndarray:
@@ -111,9 +97,10 @@ class RootOrientation:
                                        MOUNTS[_ROOT]))
 
     def front(self, q_s_root: np.ndarray) -> np.ndarray:
-        """f(t) of Eq. 1 (camera space, unit)."""
-        q_x = self.sensors_in_camera(q_s_root)
-        return quat.rotate(quat.mul(q_x, quat.conj(self._q_x_t0)), self._f_t0)
+        """f(t) of Eq. 1 (camera space, unit).  With f(t0) = q_X,root(t0) ∘ M⁻¹ [F] (F the
+        rest pose's front) the t0 terms cancel: f(t) = q_X,root(t) ∘ M⁻¹ [F], the Hips'
+        front."""
+        return quat.rotate(self.hips_rotation(q_s_root), _FORWARD)
 
 
 def _mean_alignment(bones: np.ndarray, q_s: np.ndarray, mount: np.ndarray) -> np.ndarray:
@@ -129,7 +116,7 @@ def _gravity_alignment(bones: np.ndarray, q_s: np.ndarray, up: np.ndarray,
     of the angle between the bone's front (+z of its frame, horizontal enough in the
     frontal standing frames of t0) as tracked and as the sensor measures it."""
     up = up / np.linalg.norm(up)
-    g = _shortest_arc(_IMU_UP, up)
+    g = quat.arc(_IMU_UP, up)
     imu_bones = quat.mul(quat.mul(g, q_s), quat.conj(mount))
     angles = []
     for tracked, measured in zip(bones, imu_bones):

@@ -40,6 +40,7 @@ from common.tracker.features import SENSOR_ROWS, heading_of
 from common.tracker.fusion import FusionResult, fuse, fuse_dense
 from common.tracker.geodesic import N_EPS, Extrema, geodesic_extrema
 from common.tracker.imu_sync import ImuSample
+from common.tracker.mounting import MountEstimate
 from common.tracker.optimize import Solver, SolverParams
 from common.tracker.orientation import RootOrientation, torso_front
 from common.tracker.rendered_index import RenderedIndex
@@ -147,6 +148,7 @@ class Tracker:
         self.fixed_vertices = _spread_vertices(fitted, settings.fixed_correspondences)
         self.last: np.ndarray | None = None
         self.before: np.ndarray | None = None   # the pose before the last (the dense prior)
+        self.mounts: MountEstimate | None = None  # how the IMUs are strapped on, once known
         self._orient_weights = settings.orient_weight * np.array(
             [n in settings.orient_sensors for n in IMU_NAMES], dtype=np.float64)
         self._orient_whole = np.array([n in settings.orient_whole for n in IMU_NAMES])
@@ -174,6 +176,13 @@ class Tracker:
             self.drift = other.drift
         self._drift_t = other._drift_t
         self.last, self.before = other.last, other.before
+        self.mounts = other.mounts
+
+    def use_mounts(self, mounts: MountEstimate) -> None:
+        """Read every IMU through its estimated mount from now on, aligned by the
+        estimate's A (common.tracker.mounting)."""
+        self.mounts = mounts
+        self.orientation.align(mounts.alignment)
 
     # ------------------------------------------------------------------ per frame
     def process(self, depth: np.ndarray, scale: float, imu: ImuSample | None) -> TrackResult:
@@ -184,6 +193,7 @@ class Tracker:
     def _process(self, depth: np.ndarray, scale: float, imu: ImuSample | None) -> TrackResult:
         clock = _Clock()
         var = self.variant
+        imu = self._mounted(imu)
         full = var.imu and imu is not None and bool(imu.ok.all())
         if self.drift is not None and imu is not None and self.orientation.calibrated:
             imu = ImuSample(imu.t, self.drift.apply(imu.quat), imu.ok)
@@ -273,7 +283,7 @@ class Tracker:
         """A pose from the IMUs alone, as the ``imu`` variant tracks after t0 (state
         "imu_only"): None without IMUs in this variant, t0, a last pose, or usable
         readings.  It does not become the last pose: the depth fit resumes from its own."""
-        readings = self._readings(imu)
+        readings = self._readings(self._mounted(imu))
         if readings is None or not self.orientation.calibrated or self.last is None:
             return None
         params = self.inertial_params(readings)
@@ -293,6 +303,13 @@ class Tracker:
         return params
 
     # ------------------------------------------------------------------ helpers
+    def _mounted(self, imu: ImuSample | None) -> ImuSample | None:
+        """The readings as sensors on their nominal mounts would give them, once the
+        mounts are estimated."""
+        if self.mounts is None or imu is None:
+            return imu
+        return ImuSample(imu.t, self.mounts.correct(imu.quat), imu.ok)
+
     def _readings(self, imu: ImuSample | None) -> ImuSample | None:
         """The readings this frame can use: all six; or, once t0 aligned them, those
         that are there when some are missing (a sensor gone silent), with a missing root
@@ -335,7 +352,7 @@ class Tracker:
         _, rot = self.model.joints(params)
         k = IMU_NAMES.index(sensor)
         self.orientation.offer(rot[IMU_BONE_INDEX[k]], imu.quat[k], self.segmenter.up(),
-                               sensor, rot[0])
+                               sensor)
 
     def _update_drift(self, imu: ImuSample, measured: np.ndarray, params: np.ndarray,
                       part_visibility: dict) -> None:

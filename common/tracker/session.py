@@ -48,7 +48,7 @@ class TrackingSession:
         result = self.tracker.process(depth, frame.scale, sample)
         cal = self.calibrating
         if cal is not None and cal.active:
-            estimate = cal.step(self.tracker, frame.t, result, depth, frame.scale)
+            estimate = cal.step(self.tracker, frame.t, result, depth, frame.scale, sample)
             if estimate is not None:
                 self.tracker = estimate
             if result.state != "lost":
