@@ -15,7 +15,7 @@ from common.skeleton import EVAL_INDEX, INDEX
 from common.tracker.database import PoseDatabase
 from common.tracker.imu_sync import ImuBuffer
 from common.tracker.metrics import joint_errors
-from common.tracker.orientation import RootOrientation
+from common.tracker.orientation import HeadingStandIn, RootOrientation
 from common.tracker.variants import DEFAULT_VARIANT, NAMES as VARIANTS
 from common.wire import schema
 from common.wire.recording import RecordingReader, read_messages
@@ -111,6 +111,27 @@ def test_front_direction_follows_the_root_sensor():
 
 
 # ---------------------------------------------------------------- IMU sync
+def test_stand_in_heading_from_the_other_sensors():
+    """With the root silent: offsets to the Hips learnt on frames the depth trusts, then
+    the Hips' heading from the lower legs and the head, across ±π, a head turned aside
+    left out, nothing before any offset."""
+    rng = np.random.default_rng(9)
+    stand_in = HeadingStandIn(rate=0.2)
+    offsets = {"lleg": 0.3, "rleg": -0.2, "head": 0.1}
+    assert stand_in.heading({"lleg": 0.0}) is None
+    for _ in range(40):
+        hips = rng.uniform(-np.pi, np.pi)
+        stand_in.learn(hips, {n: hips - d + rng.normal(0, 0.02) for n, d in offsets.items()})
+    for hips in (3.1, -3.1, 0.5):
+        headings = {n: hips - d for n, d in offsets.items()}
+        assert abs(np.angle(np.exp(1j * (stand_in.heading(headings) - hips)))) < 0.02
+        headings["head"] += 1.2              # looking aside: the legs outvote it
+        assert abs(np.angle(np.exp(1j * (stand_in.heading(headings) - hips)))) < 0.02
+        assert abs(np.angle(np.exp(1j * (stand_in.heading({"lleg": hips - 0.3}) - hips)))) < 0.02
+    stand_in.reset()
+    assert stand_in.heading({"lleg": 0.0, "head": 0.0}) is None
+
+
 def test_imu_buffer_slerps_to_the_frame_time():
     names = ("root", "larm", "rarm", "lleg", "rleg", "head")
     a, b = _random_quats(6, 5), _random_quats(6, 6)

@@ -152,3 +152,50 @@ def torso_front(points: np.ndarray, centroid: np.ndarray) -> tuple[np.ndarray, f
     if normal[2] > 0:
         normal = -normal
     return normal, float(s[2] / max(s[1], 1e-9))
+
+
+class HeadingStandIn:
+    """The Hips' heading while the root sensor is silent, from the sensors that are
+    there: each lower leg's and the head's heading plus its offset to the Hips.
+
+    The offsets are learnt on frames whose torso plane faces the camera (or away
+    from it), where the depth fit's Hips heading is sound (a running circular mean, ``rate`` per
+    frame); the estimate is the circular mean of the sensors' headings plus
+    their offsets, leaving out the one farthest from the others' mean when it
+    lies more than ``outlier_deg`` off (a head turned to look aside, a leg
+    kicking out).  The hip and the neck keep these bones within tens of degrees
+    of the trunk's heading, so the estimate, unlike the last pose's Hips carried
+    on, does not drift with the depth fit.
+    """
+
+    SENSORS = ("lleg", "rleg", "head")
+
+    def __init__(self, rate: float = 0.1, outlier_deg: float = 45.0):
+        self.rate = rate
+        self.outlier = math.radians(outlier_deg)
+        self.offsets: dict[str, complex] = {}   # sensor -> unit phasor of its offset
+
+    def reset(self) -> None:
+        self.offsets.clear()
+
+    def learn(self, hips_heading: float, headings: dict[str, float]) -> None:
+        """A frontal frame: the fitted Hips' heading and the sensors' bone headings."""
+        for name, psi in headings.items():
+            z = np.exp(1j * (hips_heading - psi))
+            old = self.offsets.get(name)
+            z = z if old is None else (1.0 - self.rate) * old + self.rate * z
+            self.offsets[name] = z / abs(z)
+
+    def heading(self, headings: dict[str, float]) -> float | None:
+        """The Hips' heading from the sensors' bone headings; None without an offset."""
+        votes = {n: np.exp(1j * psi) * self.offsets[n] for n, psi in headings.items()
+                 if n in self.offsets}
+        if not votes:
+            return None
+        if len(votes) >= 3:
+            total = sum(votes.values())
+            off = {n: abs(np.angle(v * np.conj(total - v))) for n, v in votes.items()}
+            worst = max(off, key=off.get)
+            if off[worst] > self.outlier:
+                del votes[worst]
+        return float(np.angle(sum(votes.values())))

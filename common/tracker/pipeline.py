@@ -29,20 +29,20 @@ import numpy as np
 from common import quat
 from common.body import FittedBody
 from common.camera import Intrinsics
-from common.sensors import IMU_BONE_INDEX, IMU_NAMES
+from common.sensors import IMU_BONE_INDEX, IMU_NAMES, MOUNTS
 from common.skeleton import N_PARAMS
 from common.tracker import lookup
 from common.tracker.database import ActorDatabase
 from common.tracker.dense import DenseImage, DenseParams, DenseSolver
 from common.tracker.drift import SENSOR_PARTS, DriftParams, HeadingCorrection
 from common.tracker.energy import Observation, observe, orientation_targets
-from common.tracker.features import SENSOR_ROWS, heading_of
+from common.tracker.features import SENSOR_ROWS, heading_of, heading_quat
 from common.tracker.fusion import FusionResult, fuse, fuse_dense
 from common.tracker.geodesic import N_EPS, Extrema, geodesic_extrema
 from common.tracker.imu_sync import ImuSample
 from common.tracker.mounting import MountEstimate
 from common.tracker.optimize import Solver, SolverParams
-from common.tracker.orientation import RootOrientation, torso_front
+from common.tracker.orientation import HeadingStandIn, RootOrientation, torso_front
 from common.tracker.rendered_index import RenderedIndex
 from common.tracker.segmentation import Segmentation, Segmenter
 from common.tracker.variants import Variant, variant as variant_named
@@ -140,6 +140,7 @@ class Tracker:
             self.dense_image = DenseImage(intr, settings.dense)
         self.segmenter = Segmenter(intr)
         self.orientation = RootOrientation()
+        self.stand_in = HeadingStandIn()
         self.drift = HeadingCorrection(settings.drift) if settings.drift is not None else None
         self._drift_t: float | None = None   # the IMU time of the last drift update
         self.lookup = lookup_stage or lookup.LookupStage(
@@ -162,6 +163,7 @@ class Tracker:
     def reset(self) -> None:
         """Re-initialise (t0 again): forget the alignment, the drift and the last pose."""
         self.orientation.reset()
+        self.stand_in.reset()
         if self.drift is not None:
             self.drift.reset()
         self._drift_t = None
@@ -172,6 +174,7 @@ class Tracker:
         switch): its room model, IMU alignment, drift offsets and last poses."""
         self.segmenter = other.segmenter
         self.orientation = other.orientation
+        self.stand_in = other.stand_in
         if self.drift is not None and other.drift is not None:
             self.drift = other.drift
         self._drift_t = other._drift_t
@@ -267,6 +270,8 @@ class Tracker:
             self._maybe_calibrate(front, final, sample)
         elif aligned and fused is not None and self.drift is not None:
             self._update_drift(imu, sample.ok, final, v.part_visibility)
+        if aligned and not sample.ok[_ROOT_IMU]:
+            self._learn_stand_in(seg, final, sample)
         # "init" only until t0; after it, a frame without IMU readings is tracked on depth.
         state = "init" if var.imu and not self.orientation.calibrated else "tracking"
         vis = {} if var.fixed_correspondences else v.part_visibility
@@ -327,11 +332,36 @@ class Tracker:
         if self.last is None:
             return None
         _, rot = self.model.joints(self.last)
+        hips = rot[0]   # joint 0: the Hips
+        psi = self.stand_in.heading(self._bone_headings(imu))
+        if psi is not None:   # the last pose's Hips turned to the other sensors' heading
+            hips = quat.mul(heading_quat(psi - float(heading_of(hips))), hips)
         readings = imu.quat.copy()
-        readings[_ROOT_IMU] = self.orientation.root_reading(rot[0])   # joint 0: the Hips
+        readings[_ROOT_IMU] = self.orientation.root_reading(hips)
         ok = imu.ok.copy()
         ok[_ROOT_IMU] = True
         return ImuSample(imu.t, readings, ok)
+
+    def _bone_headings(self, imu: ImuSample) -> dict[str, float]:
+        """Headings of the stand-in sensors' bones (camera space) by their readings."""
+        out = {}
+        for name in HeadingStandIn.SENSORS:
+            k = IMU_NAMES.index(name)
+            if imu.ok[k]:
+                bone = quat.mul(self.orientation.sensors_in_camera(imu.quat[k]),
+                                quat.conj(MOUNTS[k]))
+                out[name] = float(heading_of(bone))
+        return out
+
+    def _learn_stand_in(self, seg, params: np.ndarray, imu: ImuSample) -> None:
+        """With the root silent: a frame whose torso plane faces the camera (or away:
+        the plane cannot tell) teaches the stand-in the sensors' offsets to the
+        fitted Hips."""
+        front, _ = torso_front(seg.points, seg.centroid)
+        if math.degrees(math.acos(min(1.0, -front[2]))) > self.settings.frontal_deg:
+            return
+        _, rot = self.model.joints(params)
+        self.stand_in.learn(float(heading_of(rot[0])), self._bone_headings(imu))
 
     def _inertial_only(self, imu: ImuSample, clock) -> TrackResult:
         """The imu variant after t0 (score it root-relative)."""
