@@ -91,13 +91,21 @@ def main() -> None:
         return
     data = config.data_dir(args.data)
     db = PoseDatabase.load_or_build(data=data)
-    rows = []
-    for rec in args.recordings:
-        rows.append(measure(rec, db, args.variant, data))
-        print(json.dumps(rows[-1]), flush=True)
-    if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
+    rows = measure_all([lambda rec=rec: measure(rec, db, args.variant, data)
+                        for rec in args.recordings], args.json)
     print_table(rows)
+
+
+def measure_all(measures, json_out: Path | None) -> list[dict]:
+    """Each measurement's row, printed as JSON when it is done (a long run shows its
+    progress and keeps what it measured), and all of them into ``json_out``."""
+    rows = []
+    for measure_one in measures:
+        rows.append(measure_one())
+        print(json.dumps(rows[-1]), flush=True)
+    if json_out:
+        json_out.write_text(json.dumps(rows, indent=1))
+    return rows
 
 
 if __name__ == "__main__":

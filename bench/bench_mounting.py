@@ -19,7 +19,6 @@ and .cache/bench-mount90/recordings as bench/benchmark.py --imu-mount 90 writes 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +30,8 @@ from common.tracker.mounting import angle_deg, bone_axis_deg
 from common.tracker.variants import DEFAULT_VARIANT
 from common.wire.recording import RecordingReader
 from services.eval import track_recording
+
+from bench_calibration import measure_all   # bench/ is this script's folder
 
 
 def _after(result: dict) -> float | None:
@@ -100,13 +101,8 @@ def main() -> None:
     data = config.data_dir(args.data)
     db = PoseDatabase.load_or_build(data=data)
     names = args.sequences or sorted(p.stem for p in args.base.glob("*.rec"))
-    rows = []
-    for name in names:
-        rows.append(measure(name, args.base / f"{name}.rec", args.mounted / f"{name}.rec", db,
-                            args.variant, data))
-        print(json.dumps(rows[-1]), flush=True)
-    if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
+    rows = measure_all([lambda n=n: measure(n, args.base / f"{n}.rec", args.mounted / f"{n}.rec",
+                                            db, args.variant, data) for n in names], args.json)
     print_table(rows)
 
 
