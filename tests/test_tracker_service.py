@@ -291,6 +291,26 @@ def test_a_silent_sensor_keeps_tracking_and_is_named(make_tracker, messages, tra
     assert np.median(errors_mm(poses, truth)) < 1.3 * np.median(errors_mm(full, truth)) + 5.0
 
 
+def test_a_root_sensor_going_silent_hands_over_to_the_stand_in(make_tracker, messages, tracked):
+    """The root IMU's battery dies half-way: the lower legs and the head, whose offsets
+    to the Hips were learnt while it reported, give the trunk's heading from then on."""
+    from services.eval import silenced
+    _, full, truth = tracked
+    bundles = [m.t for _, _, m in messages if isinstance(m, schema.ImuBundle)]
+    dies = bundles[len(bundles) // 2]
+    quiet = [(k, r, silenced(m, frozenset(["root"]))
+              if isinstance(m, schema.ImuBundle) and m.t >= dies else m)
+             for k, r, m in messages]
+    live = LiveTracker("trk", make_tracker)
+    poses, _ = feed(live, quiet)
+    after = [p for p in poses if p.t > dies + 0.1]
+    assert after and {p.state for p in after} == {"tracking"}
+    assert all(p.imu_missing == ("root",) for p in after)
+    assert set(live.session.tracker.stand_in.offsets) == {"lleg", "rleg", "head"}
+    same = [p for p in full if p.t > dies + 0.1]
+    assert np.median(errors_mm(after, truth)) < 1.3 * np.median(errors_mm(same, truth)) + 5.0
+
+
 def test_an_imu_host_clock_ahead_is_mapped_back_before_pairing(make_tracker, messages, tracked):
     _, reference, _ = tracked
     shifted, _ = feed(LiveTracker("trk", make_tracker), messages, imu_shift=IMU_SHIFT_S)

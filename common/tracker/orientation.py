@@ -158,9 +158,10 @@ class HeadingStandIn:
     """The Hips' heading while the root sensor is silent, from the sensors that are
     there: each lower leg's and the head's heading plus its offset to the Hips.
 
-    The offsets are learnt on frames whose torso plane faces the camera (or away
-    from it), where the depth fit's Hips heading is sound (a running circular mean, ``rate`` per
-    frame); the estimate is the circular mean of the sensors' headings plus
+    The offsets are running circular means (``rate`` per frame), learnt from the
+    root sensor's Hips while it reports, and while it is silent on frames whose
+    torso plane faces the camera (or away), where the depth fit's Hips heading is
+    sound; the estimate is the circular mean of the sensors' headings plus
     their offsets, leaving out the one farthest from the others' mean when it
     lies more than ``outlier_deg`` off (a head turned to look aside, a leg
     kicking out).  The hip and the neck keep these bones within tens of degrees

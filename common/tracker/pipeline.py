@@ -221,6 +221,8 @@ class Tracker:
         if aligned:
             hips = self.orientation.hips_rotation(imu.quat[0])
             heading = float(heading_of(hips))
+            if sample.ok[_ROOT_IMU]:   # ready for the root sensor going silent
+                self.stand_in.learn(heading, self._bone_headings(imu))
         else:
             front, _ = torso_front(seg.points, seg.centroid)
             hips = None
