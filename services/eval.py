@@ -297,9 +297,11 @@ def _actor_line(r: dict) -> str:
     est = cal.get("estimate") or {}
     bones = (f"  bones {r['bone_error_mm']:.1f} mm (limbs {r['limb_bone_error_mm']:.1f})"
              if "bone_error_mm" in r else "")
+    mounts = (", mounts " + " ".join(f"{n} {d:.0f}°" for n, d in est["mount_deg"].items())
+              if "mount_deg" in est else "")
     return (f"  actor {r['actor']}{bones}" + (f" (calibration {cal['state']}, {est['frames']} "
-            f"frames over {est['data_s']:.1f} s, {est['compute_s']:.1f} s compute)" if est
-            else f" (calibration {cal['state']})" if cal else ""))
+            f"frames over {est['data_s']:.1f} s, {est['compute_s']:.1f} s compute{mounts})"
+            if est else f" (calibration {cal['state']})" if cal else ""))
 
 
 def _summary(results: list[dict], variant: str) -> dict:
