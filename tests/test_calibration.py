@@ -13,6 +13,7 @@ from common.body import BodyError, BodyModel
 from common.body_shape import PRESETS
 from common.config import resolve_bvh
 from common.sim.synthesis import synthesize
+from common.sensors import IMU_NAMES
 from common.skeleton import INDEX, Skeleton
 from common.tracker.calibration import (BONES, LIMB_BONES, RATIOS, CalibrationError,
                                         CalibrationParams, CalibrationWindow, actor_from_ratios,
@@ -232,6 +233,12 @@ def test_live_tracker_calibrates_on_a_thread_and_switches(small_db, shaped):
     assert info["state"] != "calibrating" and states[0] == "init"
     estimate = info["calibration"]["estimate"]
     assert info["actor_skeleton"] == estimate["actor_skeleton"]
+    # The mounts were estimated with it and the estimate's tracker reads through them
+    # (how close they come is test_calibration_recovers_the_mounts'; on this drinking
+    # clip, where the person stands, the heading ψ is poorly fixed: docs/benchmark.md).
+    assert set(estimate["mount_deg"]) == set(IMU_NAMES)
+    np.testing.assert_allclose(live.session.tracker.mounts.mounts, estimate["mounts"],
+                               atol=1e-6)
     assert info["girth"] == pytest.approx(estimate["girth"], abs=1e-4)
     live.recalibrate()   # the calibrate queryable: collecting again, the estimate tracking
     assert live.info()["state"] == "calibrating" and cal.state == "collecting"
@@ -278,7 +285,7 @@ def strapped(tmp_path_factory):
 
 
 def test_calibration_recovers_the_mounts(small_db, strapped):
-    from common.sensors import BONE_AXIS, IMU_NAMES
+    from common.sensors import BONE_AXIS
     from common.tracker.mounting import angle_deg, bone_axis_deg
     runs = {deg: track_recording(rec, small_db, "hdbi", config.data_dir(), actor="estimate")
             for deg, rec in strapped.items()}
