@@ -68,12 +68,14 @@ def test_a_sensor_never_there_keeps_its_nominal_mount():
     ok[:, IMU_NAMES.index("head")] = False
     ok[2, IMU_NAMES.index("larm")] = False
     readings[:, IMU_NAMES.index("head")] = np.nan     # what a dead sensor may send
+    readings[5, IMU_NAMES.index("rleg")] = 0.0        # ... or a reading reported ok
     est = estimate_mounts(bones, readings, ok, UP)
     head = IMU_NAMES.index("head")
     assert np.allclose(est.mounts[head], quat.IDENTITY) and np.isnan(est.residual_deg[head])
     others = [k for k in range(6) if k != head]
     assert angle_deg(est.mounts[others], mounts[others]).max() < 0.01
     assert est.frames[IMU_NAMES.index("larm")] == 11
+    assert est.frames[IMU_NAMES.index("rleg")] == 11
     info = est.to_info()
     assert info["mount_residual_deg"]["head"] is None and info["mount_deg"]["head"] == 0.0
 

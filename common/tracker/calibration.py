@@ -33,9 +33,9 @@ import numpy as np
 from common.body import BodyError, BodyModel
 from common.camera import Intrinsics
 from common.render import new_result, render_into
+from common.sensors import IMU_BONE_INDEX
 from common.skeleton import INDEX, N_PARAMS, PARENTS, Skeleton, fk_reference
 from common.tracker.dense import DenseImage, DenseParams, DenseSolver
-from common.sensors import IMU_BONE_INDEX
 from common.tracker.energy import PoseModel
 from common.tracker.mounting import MountEstimate, estimate_mounts
 from common.tracker.segmentation import Segmentation
@@ -286,12 +286,12 @@ def calibrate(frames: list[CalibrationFrame], body: BodyModel, template: Skeleto
     _, poses = trial(ratios, [f.params for f in frames])
     start, poses = trial(ratios, poses)
     ratios, score, poses = _compass_search(trial, ratios, start, poses, params)
+    mounts = _mounts(frames, poses, trial.model, up)
     return CalibrationResult(
         actor=actor_from_ratios(template, ratios), girth=float(ratios[-1]),
         ratios=dict(zip(RATIOS, ratios.tolist())), score_start=float(start),
         score=float(score), frames=len(frames), data_s=frames[-1].t - frames[0].t,
-        trials=trial.count, compute_s=time.perf_counter() - began,
-        mounts=_mounts(frames, poses, trial.model, up))
+        trials=trial.count, compute_s=time.perf_counter() - began, mounts=mounts)
 
 
 def _mounts(frames, poses, model: PoseModel, up) -> MountEstimate | None:

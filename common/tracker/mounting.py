@@ -129,7 +129,8 @@ def _check(bone_rot, readings, ok, up):
     u = np.asarray(up, dtype=np.float64)
     if u.shape != (3,) or not np.isfinite(u).all() or not np.linalg.norm(u) > 0:
         raise MountingError(f"up must be a nonzero 3-vector, got {up!r}")
-    good = good & np.isfinite(q).all(axis=-1) & np.isfinite(g).all(axis=-1)
+    good = (good & np.isfinite(q).all(axis=-1) & np.isfinite(g).all(axis=-1)
+            & (np.abs(q).sum(axis=-1) > 1e-6))   # an all-zero reading says nothing
     q = np.where(good[..., None], q, quat.IDENTITY)
     g = np.where(good[..., None], g, quat.IDENTITY)
     return quat.normalize(g), quat.normalize(q), good
