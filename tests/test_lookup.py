@@ -42,6 +42,17 @@ def random_quats(rng, n):
     return quat.normalize(rng.standard_normal((n, 4)))
 
 
+def test_heading_is_the_outer_yzx_euler_angle():
+    rng = np.random.default_rng(3)
+    q = random_quats(rng, 500) * rng.uniform(0.5, 2.0, (500, 1))   # not unit: normalised
+    np.testing.assert_array_equal(heading_of(q), quat.to_euler(q, "YZX")[:, 0])
+    # A turn about the vertical adds to the heading alone (R = Ry(ψ) Rz Rx).
+    psi = rng.uniform(-3.1, 3.1, 50)
+    turned = heading_of(quat.mul(heading_quat(psi), q[0]))
+    np.testing.assert_allclose(np.angle(np.exp(1j * (turned - heading_of(q[0])))), psi,
+                               atol=1e-9)
+
+
 def test_inertial_feature_ignores_a_common_rotation_about_vertical():
     rng = np.random.default_rng(0)
     q = random_quats(rng, 6)

@@ -63,8 +63,11 @@ class FeatureError(ValueError):
 # ------------------------------------------------------------------ heading
 
 def heading_of(root_rot: np.ndarray) -> np.ndarray:
-    """Heading ψ (…,) of global Hips rotations (…, 4): the outer angle of Euler "YZX"."""
-    return quat.to_euler(np.asarray(root_rot, dtype=np.float64), "YZX")[..., 0]
+    """Heading ψ (…,) of global Hips rotations (…, 4): the outer angle of Euler "YZX",
+    atan2(-m20, m00) of the rotation matrix (``quat.to_euler``'s arithmetic for it,
+    without the other eight entries: this runs several times a frame)."""
+    w, x, y, z = np.moveaxis(quat.normalize(np.asarray(root_rot, dtype=np.float64)), -1, 0)
+    return np.arctan2(-(2 * (x * z - w * y)), 1 - 2 * (y * y + z * z))
 
 
 def heading_quat(heading) -> np.ndarray:

@@ -50,6 +50,7 @@ from common.tracker.visibility import Visibility, VisibilityModel
 
 _ALL_PARAMS = np.arange(N_PARAMS, dtype=np.int32)
 _ROOT_IMU = IMU_NAMES.index("root")
+_STAND_IN_ROWS = np.array([IMU_NAMES.index(n) for n in HeadingStandIn.SENSORS])
 # With the root sensor silent, t0 aligns on the first of these that reports: the bones
 # depth tracks best in a frontal standing pose first, the forearms last.
 T0_FALLBACK = ("head", "lleg", "rleg", "larm", "rarm")
@@ -346,14 +347,13 @@ class Tracker:
 
     def _bone_headings(self, imu: ImuSample) -> dict[str, float]:
         """Headings of the stand-in sensors' bones (camera space) by their readings."""
-        out = {}
-        for name in HeadingStandIn.SENSORS:
-            k = IMU_NAMES.index(name)
-            if imu.ok[k]:
-                bone = quat.mul(self.orientation.sensors_in_camera(imu.quat[k]),
-                                quat.conj(MOUNTS[k]))
-                out[name] = float(heading_of(bone))
-        return out
+        rows = _STAND_IN_ROWS[imu.ok[_STAND_IN_ROWS]]
+        if not len(rows):
+            return {}
+        # One batched product per frame: per-sensor numpy calls cost ~0.35 ms.
+        bones = quat.mul(self.orientation.sensors_in_camera(imu.quat[rows]),
+                         quat.conj(MOUNTS[rows]))
+        return {IMU_NAMES[k]: float(psi) for k, psi in zip(rows, heading_of(bones))}
 
     def _learn_stand_in(self, seg, params: np.ndarray, imu: ImuSample) -> None:
         """With the root silent: a frame whose torso plane faces the camera (or away:
