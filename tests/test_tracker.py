@@ -101,6 +101,33 @@ def test_t0_from_another_sensor_when_the_root_is_silent(sensor):
     assert not o.calibrated
 
 
+def test_t0_from_several_sensors_facing_as_the_hips():
+    """With the root silent, t0 takes the lower legs and the head as facing where the
+    fitted Hips face: their bones turned about the vertical by +δ, -δ and 0 from the
+    Hips (feet turned out, the head straight) give the alignment back; a shift of the
+    sensors between frames starts t0 again."""
+    from common.sensors import IMU_NAMES
+    names = ("lleg", "rleg", "head")
+    rows = [IMU_NAMES.index(n) for n in names]
+    heading = quat.from_axis_angle(np.array([0.0, 0.0, 1.0]), -2.1)
+    w = quat.from_axis_angle(np.array([1.0, 0.0, 0.0]), np.pi / 2)
+    a_true = quat.conj(quat.mul(heading, w))
+    up = np.array([0.0, 1.0, 0.0])
+    turns = quat.from_axis_angle(up, np.radians([12.0, -12.0, 0.0]))
+    o = RootOrientation(frames=5)
+    for hips in quat.mul(quat.from_axis_angle(up, np.linspace(-0.2, 0.2, 5))[:, None],
+                         quat.from_axis_angle(np.array([1.0, 0.0, 0.0]), 0.1)):
+        bones = quat.mul(turns, hips)
+        q_s = quat.mul(quat.conj(a_true), quat.mul(bones, MOUNTS[rows]))
+        done = o.offer(np.repeat(hips[None], 3, axis=0), q_s, up, names)
+    assert done and np.degrees(2 * quat.angle_between(o.alignment, a_true)) < 1e-6
+    o = RootOrientation(frames=2)
+    assert not o.offer(np.repeat(hips[None], 3, axis=0), q_s, up, names)
+    assert not o.offer(hips, q_s[2], up, "head") and not o.calibrated
+    with pytest.raises(ValueError):
+        o.offer(hips, q_s, up, names)
+
+
 def test_front_direction_follows_the_root_sensor():
     o = RootOrientation(frames=1)
     hips0 = quat.from_axis_angle(np.array([0.0, 1.0, 0.0]), np.pi)  # facing the camera
@@ -238,10 +265,13 @@ def test_pose_messages_decode(small_db, clip_recording, tmp_path):
     assert {m.state for m in msgs} <= {"init", "tracking", "lost"}
 
 
-def test_a_frame_with_no_visible_part_gives_a_pose_without_energy(small_db, clip_recording):
+@pytest.mark.parametrize("variant", ["hdb", "dense"])
+def test_a_frame_with_no_visible_part_gives_a_pose_without_energy(small_db, clip_recording,
+                                                                  variant):
     """Regression: with no part above τ3 (X^DB seen nowhere) the solver had no surface
     to match the extrema with and raised EnergyError, which would end a tracker
-    service; fusion's NaN energy for an empty X_act could not go into a message."""
+    service; fusion's NaN energy for an empty X_act could not go into a message (dense
+    met it on a walk in a circle with the root sensor silent, X^DB placed out of view)."""
     from common.skeleton import Skeleton
     from common.tracker.factory import tracker_factory
     from common.tracker.pipeline import TrackerSettings
@@ -249,7 +279,7 @@ def test_a_frame_with_no_visible_part_gives_a_pose_without_energy(small_db, clip
 
     db, _ = small_db
     make = tracker_factory(Skeleton.from_meta(RecordingReader(clip_recording).meta["actor"]),
-                           db, "hdb", config.data_dir(), TrackerSettings(tau3=0.999))
+                           db, variant, config.data_dir(), TrackerSettings(tau3=0.999))
     session, energies = None, []
     for _, _, m in read_messages(clip_recording):
         if isinstance(m, schema.ImuBundle) and session is not None:
@@ -257,8 +287,11 @@ def test_a_frame_with_no_visible_part_gives_a_pose_without_energy(small_db, clip
         elif isinstance(m, schema.DepthFrame):
             if session is None:
                 session = TrackingSession(make(m.intrinsics()), "t")
-            pose, _ = session.on_depth(m)
-            energies.append(schema.decode_pose(schema.encode(pose)).energy)
+            pose, result = session.on_depth(m)
+            energies.append((result.trace.aligned, schema.decode_pose(schema.encode(pose)).energy))
             if len(energies) == 40:
                 break
-    assert energies and all(e is None for e in energies[5:]), energies
+    # Before t0 every parameter is active (fixed correspondences), so only the frames
+    # after it have an empty X_act.
+    after_t0 = [e for aligned, e in energies if aligned]
+    assert len(after_t0) >= 20 and all(e is None for e in after_t0), energies

@@ -55,21 +55,28 @@ class RootOrientation:
         return self.alignment is not None
 
     def offer(self, bone_rot: np.ndarray, q_s: np.ndarray, up: np.ndarray | None,
-              sensor: str = "root") -> bool:
+              sensor: str | tuple[str, ...] = "root") -> bool:
         """One frontal frame of t0: a sensor's tracked bone rotation (camera space) and its
-        reading, the root's (the Hips) unless that one is silent; ``up`` = the floor
-        normal in camera space, if known.  Every frame of one t0 uses the same sensor.
-        True once calibrated."""
-        self._samples.append((np.asarray(bone_rot, float), np.asarray(q_s, float), sensor))
-        if any(s != sensor for _, _, s in self._samples):
-            self._samples = self._samples[-1:]      # the sensor changed: start again
+        reading, the root's (the Hips) unless that one is silent; or several sensors'
+        (``sensor`` a tuple of n names, ``bone_rot`` and ``q_s`` (n, 4)).  ``up`` = the
+        floor normal in camera space, if known.  Every frame of one t0 uses the same
+        sensors.  True once calibrated."""
+        names = (sensor,) if isinstance(sensor, str) else tuple(sensor)
+        bones = np.asarray(bone_rot, float).reshape(-1, 4)
+        readings = np.asarray(q_s, float).reshape(-1, 4)
+        if not (len(bones) == len(readings) == len(names)):
+            raise ValueError(f"{len(names)} sensors, {len(bones)} bone rotations and "
+                             f"{len(readings)} readings")
+        if self._samples and self._samples[0][2] != names:
+            self._samples.clear()                   # the sensors changed: start again
+        self._samples.append((bones, readings, names))
         if len(self._samples) < self.frames:
             return False
-        bones = np.array([b for b, _, _ in self._samples])
-        q_s = np.array([q for _, q, _ in self._samples])
-        mount = MOUNTS[IMU_NAMES.index(sensor)]
-        self.alignment = _gravity_alignment(bones, q_s, up, mount) if up is not None \
-            else _mean_alignment(bones, q_s, mount)
+        bones = np.concatenate([b for b, _, _ in self._samples])
+        q_s = np.concatenate([q for _, q, _ in self._samples])
+        mounts = MOUNTS[[IMU_NAMES.index(n) for _, _, ns in self._samples for n in ns]]
+        self.alignment = _gravity_alignment(bones, q_s, up, mounts) if up is not None \
+            else _mean_alignment(bones, q_s, mounts)
         self._samples.clear()
         return True
 
@@ -103,21 +110,21 @@ class RootOrientation:
         return quat.rotate(self.hips_rotation(q_s_root), _FORWARD)
 
 
-def _mean_alignment(bones: np.ndarray, q_s: np.ndarray, mount: np.ndarray) -> np.ndarray:
-    """The paper's A per frame, averaged (principal eigenvector of Σ q qᵀ)."""
-    per_frame = quat.mul(quat.mul(bones, mount), quat.conj(q_s))
+def _mean_alignment(bones: np.ndarray, q_s: np.ndarray, mounts: np.ndarray) -> np.ndarray:
+    """The paper's A per sample, averaged (principal eigenvector of Σ q qᵀ)."""
+    per_frame = quat.mul(quat.mul(bones, mounts), quat.conj(q_s))
     _, vecs = np.linalg.eigh(per_frame.T @ per_frame)
     return quat.canonical(vecs[:, -1])
 
 
 def _gravity_alignment(bones: np.ndarray, q_s: np.ndarray, up: np.ndarray,
-                       mount: np.ndarray) -> np.ndarray:
-    """A with A[+z_IMU] = up; its heading about ``up`` the circular mean over the frames
+                       mounts: np.ndarray) -> np.ndarray:
+    """A with A[+z_IMU] = up; its heading about ``up`` the circular mean over the samples
     of the angle between the bone's front (+z of its frame, horizontal enough in the
     frontal standing frames of t0) as tracked and as the sensor measures it."""
     up = up / np.linalg.norm(up)
     g = quat.arc(_IMU_UP, up)
-    imu_bones = quat.mul(quat.mul(g, q_s), quat.conj(mount))
+    imu_bones = quat.mul(quat.mul(g, q_s), quat.conj(mounts))
     angles = []
     for tracked, measured in zip(bones, imu_bones):
         a = _horizontal(quat.rotate(measured, _FORWARD), up)

@@ -51,9 +51,11 @@ from common.tracker.visibility import Visibility, VisibilityModel
 _ALL_PARAMS = np.arange(N_PARAMS, dtype=np.int32)
 _ROOT_IMU = IMU_NAMES.index("root")
 _STAND_IN_ROWS = np.array([IMU_NAMES.index(n) for n in HeadingStandIn.SENSORS])
-# With the root sensor silent, t0 aligns on the first of these that reports: the bones
-# depth tracks best in a frontal standing pose first, the forearms last.
-T0_FALLBACK = ("head", "lleg", "rleg", "larm", "rarm")
+# With the root sensor silent, t0 aligns on the lower legs and the head that report,
+# taken to face where the fitted Hips do in its frontal standing frames (the fit's own
+# heading of a head or an upright shin, which depth barely shows, is not sound); with
+# none of them, on the first forearm that reports, through its own fitted bone.
+T0_FOREARMS = ("larm", "rarm")
 
 
 @dataclass(frozen=True)
@@ -253,21 +255,22 @@ class Tracker:
                                      self._orient_whole) \
             if var.orientation_term and aligned else None
         fused = None
-        if var.generative == "dense":
+        seen = len(v.active) if var.generative == "dense" else len(v.surface)
+        if not seen:
+            # X^DB is seen nowhere (outside the image, or every part below τ3): nothing
+            # to align the model with; the pose is the lookup's, as late fusion gives
+            # it for an empty X_act.
+            final, energy = x_s.copy(), None
+        elif var.generative == "dense":
             whole = self.segmenter.with_attached(seg)
             image = self.dense_image.observe(whole.mask, whole.points, whole.pixels, depth,
                                              scale)
             fused = fuse_dense(x_db, self.last, x_s, image, v.active, self.dense_solver, orient,
                                self.dense_solver.predict(self.last, self.before))
             final, energy = fused.params, fused.energy
-        elif len(v.surface):
+        else:
             fused = fuse(x_db, self.last, x_s, obs, v, self.solver, orient)
             final, energy = fused.params, fused.energy
-        else:
-            # X^DB is seen nowhere (outside the image, or every part below τ3): nothing
-            # to align the model with; the pose is the lookup's, as late fusion gives
-            # it for an empty X_act.
-            final, energy = x_s.copy(), None
         clock.lap("optimize")
         if var.imu and sample is not None and not self.orientation.calibrated:
             self._maybe_calibrate(front, final, sample)
@@ -375,16 +378,23 @@ class Tracker:
     def _maybe_calibrate(self, front: np.ndarray, params: np.ndarray, imu: ImuSample) -> None:
         """t0: the first frames whose torso faces the camera (``front``: this frame's
         torso-plane front direction) fix the IMU alignment, from the root sensor, or
-        with the root silent from the first of T0_FALLBACK that is there."""
+        with the root silent as T0_FOREARMS says."""
         if math.degrees(math.acos(min(1.0, -front[2]))) > self.settings.frontal_deg:
             return
-        sensor = next((n for n in ("root", *T0_FALLBACK) if imu.ok[IMU_NAMES.index(n)]), None)
-        if sensor is None:
-            return
         _, rot = self.model.joints(params)
-        k = IMU_NAMES.index(sensor)
-        self.orientation.offer(rot[IMU_BONE_INDEX[k]], imu.quat[k], self.segmenter.up(),
-                               sensor)
+        up = self.segmenter.up()
+        if imu.ok[_ROOT_IMU]:
+            self.orientation.offer(rot[0], imu.quat[_ROOT_IMU], up, "root")
+            return
+        rows = _STAND_IN_ROWS[imu.ok[_STAND_IN_ROWS]]
+        if len(rows):
+            self.orientation.offer(np.repeat(rot[:1], len(rows), axis=0), imu.quat[rows], up,
+                                   tuple(IMU_NAMES[k] for k in rows))
+            return
+        sensor = next((n for n in T0_FOREARMS if imu.ok[IMU_NAMES.index(n)]), None)
+        if sensor is not None:
+            k = IMU_NAMES.index(sensor)
+            self.orientation.offer(rot[IMU_BONE_INDEX[k]], imu.quat[k], up, sensor)
 
     def _update_drift(self, imu: ImuSample, measured: np.ndarray, params: np.ndarray,
                       part_visibility: dict) -> None:
