@@ -51,10 +51,7 @@ from common.tracker.visibility import Visibility, VisibilityModel
 _ALL_PARAMS = np.arange(N_PARAMS, dtype=np.int32)
 _ROOT_IMU = IMU_NAMES.index("root")
 _STAND_IN_ROWS = np.array([IMU_NAMES.index(n) for n in HeadingStandIn.SENSORS])
-# With the root sensor silent, t0 aligns on the lower legs and the head that report,
-# taken to face where the fitted Hips do in its frontal standing frames (the fit's own
-# heading of a head or an upright shin, which depth barely shows, is not sound); with
-# none of them, on the first forearm that reports, through its own fitted bone.
+# With the root sensor and the stand-in's three silent, t0 aligns on the first of these.
 T0_FOREARMS = ("larm", "rarm")
 
 
@@ -377,8 +374,11 @@ class Tracker:
 
     def _maybe_calibrate(self, front: np.ndarray, params: np.ndarray, imu: ImuSample) -> None:
         """t0: the first frames whose torso faces the camera (``front``: this frame's
-        torso-plane front direction) fix the IMU alignment, from the root sensor, or
-        with the root silent as T0_FOREARMS says."""
+        torso-plane front direction) fix the IMU alignment, from the root sensor.  With
+        the root silent, from the lower legs and the head that report, taken to face
+        where the fitted Hips do in these frontal standing frames (the fit's own heading
+        of a head or an upright shin, a twist depth barely shows, is not sound); with
+        none of them, from the first of T0_FOREARMS through its own fitted bone."""
         if math.degrees(math.acos(min(1.0, -front[2]))) > self.settings.frontal_deg:
             return
         _, rot = self.model.joints(params)
