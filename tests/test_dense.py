@@ -8,6 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from common import config, quat
 from common.kernels import dense as kernel
@@ -17,7 +18,8 @@ from common.sensors import IMU_NAMES, virtual_sensors
 from common.body import BodyModel
 from common.skeleton import EVAL_INDEX, JOINTS, N_PARAMS, Skeleton
 from common.tracker.database import PoseDatabase
-from common.tracker.dense import DenseImage, DenseParams, DenseSolver, DenseWeights
+from common.tracker.dense import (TERM_NAMES, DenseImage, DenseParams, DenseSolver,
+                                  DenseWeights)
 from common.tracker.energy import NO_ORIENTATION, EnergyError, PoseModel, orientation_targets
 from common.wire import schema
 from common.wire.recording import RecordingReader
@@ -27,7 +29,8 @@ from stack import STACK_DB_CLIPS
 from test_hdbi import recording, track  # noqa: F401 (recording: 13_09, drinking, 2 s)
 
 ALL = np.arange(N_PARAMS, dtype=np.int32)
-OFF = dict(model=0.0, silhouette=0.0, data=0.0, orient=0.0, temporal=0.0, limits=0.0)
+OFF = dict(model=0.0, silhouette=0.0, data=0.0, orient=0.0, temporal=0.0, limits=0.0,
+           hidden=0.0)
 
 
 # ------------------------------------------------------------------ image kernels
@@ -185,12 +188,9 @@ def fd_vertex(pose, x, eps=1e-6):
     return out
 
 
-@pytest.mark.parametrize("terms", [dict(model=1.0), dict(silhouette=1.0), dict(data=1.0),
-                                   dict(model=1.0, silhouette=0.5, data=2.0)])
-def test_normal_equations_match_finite_differences(scene, terms):
-    solver = solver_with(scene, **terms)
-    x = solver.limit(scene.start)
-    _, h, b = built(solver, x, scene.image)
+def assert_equations_match_finite_differences(scene, solver, x, image):
+    """The build's normal equations against its logged rows, differentiated numerically."""
+    _, h, b = built(solver, x, image)
     w = solver.work
     n = int(w.n_rows[0])
     assert 50 < n <= len(w.row_vertex)
@@ -200,6 +200,62 @@ def test_normal_equations_match_finite_differences(scene, terms):
     np.testing.assert_allclose(h, rows.T @ (wt[:, None] * rows), rtol=1e-5,
                                atol=1e-6 * np.abs(h).max())
     np.testing.assert_allclose(b, rows.T @ (wt * r), rtol=1e-5, atol=1e-6 * np.abs(b).max())
+
+
+@pytest.mark.parametrize("terms", [dict(model=1.0), dict(silhouette=1.0), dict(data=1.0),
+                                   dict(model=1.0, silhouette=0.5, data=2.0)])
+def test_normal_equations_match_finite_differences(scene, terms):
+    solver = solver_with(scene, **terms)
+    assert_equations_match_finite_differences(scene, solver, solver.limit(scene.start),
+                                              scene.image)
+
+
+def unexplained_samples(scene, solver, x, n=150):
+    """Points at least 0.2 m from every vertex seen in pose x and within 0.5 m of a
+    hidden one (facing the camera, behind another part): samples no seen vertex
+    explains.  Returns them and the hidden vertices' positions."""
+    built(solver, x, scene.image)
+    w, sub = solver.work, solver.surface.subset
+    seen = w.verts[sub[w.visible[sub]]]
+    hidden = w.verts[sub[w.facing[sub] & ~w.visible[sub]]]
+    assert len(hidden) > 10
+    rng = np.random.default_rng(3)
+    cand = hidden[rng.integers(len(hidden), size=20 * n)] + rng.normal(0, 0.25, (20 * n, 3))
+    far = cKDTree(seen).query(cand)[0] > 0.2
+    near = cKDTree(hidden).query(cand)[0] < 0.5
+    pts = cand[far & near & (cand[:, 2] > 0.5)][:n]
+    assert len(pts) == n
+    return np.ascontiguousarray(pts), hidden
+
+
+def test_hidden_pull_matches_a_kd_tree_reference(scene):
+    """Samples no seen vertex explains: the data term's outlier price each, and the hidden
+    term ρ(d/σ_hidden) of the distance d to the nearest hidden vertex (1 beyond the gate)."""
+    solver = solver_with(scene, data=1.0, hidden=2.0)
+    x = solver.limit(scene.start)
+    pts, hidden = unexplained_samples(scene, solver, x)
+    built(solver, x, scene.image._replace(samples=pts))
+    wts = solver.params.weights
+    d = cKDTree(hidden).query(pts)[0]
+    s2 = (d / wts.sigma_hidden) ** 2
+    rho = np.where(d <= wts.gate_hidden, s2 / (1 + s2), 1.0)
+    terms = dict(zip(TERM_NAMES, solver.work.terms))
+    assert terms["data"] == pytest.approx(1.0)
+    assert terms["hidden"] == pytest.approx(wts.hidden * rho.mean(), rel=1e-12)
+    off = solver_with(scene, data=1.0)
+    built(off, x, scene.image._replace(samples=pts))
+    assert off.work.terms[TERM_NAMES.index("hidden")] == 0.0
+
+
+def test_hidden_pull_rows_match_finite_differences(scene):
+    solver = solver_with(scene, data=1.0, hidden=1.0)
+    x = solver.limit(scene.start)
+    pts, _ = unexplained_samples(scene, solver, x)
+    image = scene.image._replace(samples=np.concatenate([scene.image.samples, pts]))
+    assert_equations_match_finite_differences(scene, solver, x, image)
+    w = solver.work
+    pulled = ~w.visible[w.row_vertex[:int(w.n_rows[0])]]
+    assert pulled.sum() >= 3   # three rows (one per axis) for each pulled vertex
 
 
 def test_scoring_without_rows_gives_the_same_energies(scene):

@@ -47,8 +47,9 @@ Image = namedtuple("Image", "mask z normals normal_seen frame near_v near_u box 
 
 # Term weights and scales (floats; common.tracker.dense.DenseWeights documents each).
 Terms = namedtuple("Terms", "model sigma_model gate_model silhouette sigma_sil data sigma_data "
-                            "gate_data orient sigma_orient temporal sigma_rot sigma_trans "
-                            "limits limit_margin visible_tol data_window")
+                            "gate_data hidden sigma_hidden gate_hidden orient sigma_orient "
+                            "temporal sigma_rot sigma_trans limits limit_margin visible_tol "
+                            "data_window")
 
 # The body's constant data: rest normals f8[V,3]; the vertices whose model -> data
 # rows are evaluated, subset int32[M] (spread over the mesh); per vertex its top
@@ -66,11 +67,11 @@ Surface = namedtuple("Surface", "normals0 subset top rigid dof_start dofs is_tra
 Work = namedtuple("Work", "pos rot axes mats verts normals facing visible zbuf zid "
                           "acc_w acc_r merged jac touched stamp twist omega_row "
                           "omega joint_mark joint_list blocks block_b cross row_vertex row_g row_rw "
-                          "n_rows h b h_try b_try terms terms_try")
+                          "n_rows h b h_try b_try terms terms_try hidden_list hid_w hid_r")
 
 # Indices of the per-term energies in Work.terms.
-E_MODEL, E_SIL, E_DATA, E_ORIENT, E_TEMPORAL, E_LIMITS = range(6)
-N_TERMS = 6
+E_MODEL, E_SIL, E_DATA, E_ORIENT, E_TEMPORAL, E_LIMITS, E_HIDDEN = range(7)
+N_TERMS = 7
 
 
 @nb.njit(cache=True, inline="always")
@@ -365,7 +366,7 @@ def build(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, pa
     splat_visibility(surface.subset, work.verts, work.normals, image.fx, image.fy, image.cx,
                      image.cy, terms.visible_tol, work.zbuf, work.zid, work.facing, work.visible)
     _model_terms(surface, image, terms, work, energies, rows)
-    _data_term(image, terms, work, energies, rows)
+    _data_term(image, terms, surface.subset, work, energies, rows)
     if orient.joints.shape[0] > 0 and terms.orient > 0.0:
         energies[E_ORIENT] = _orient_term(rig, orient, terms, work, h, b)
     if rows:
@@ -454,10 +455,12 @@ def _model_terms(surface, image, terms, work, energies, rows):
 
 
 @nb.njit(cache=True)
-def _data_term(image, terms, work, energies, rows):
+def _data_term(image, terms, subset, work, energies, rows):
     """Data -> model: each sample to the nearest seen vertex among the front-most
     splats around its pixel (a projective search, no spatial index), point-to-plane
-    on the model's normal there, gated by the distance."""
+    on the model's normal there, gated by the distance.  A sample no seen vertex
+    explains pulls the nearest hidden vertex (facing the camera, behind another
+    part of the model) towards it, point-to-point (:func:`_hidden_pull`)."""
     n_samples = image.samples.shape[0]
     if n_samples == 0 or terms.data == 0.0:
         return
@@ -465,22 +468,31 @@ def _data_term(image, terms, work, energies, rows):
     verts, visible = work.verts, work.visible
     window = int(terms.data_window)
     e = 0.0
+    e_hidden = 0.0
     gate2 = terms.gate_data ** 2
     samples, normals = image.samples, work.normals
     acc_w, acc_r, merged = work.acc_w, work.acc_r, work.merged
     log = work.row_vertex, work.row_g, work.row_rw, work.n_rows
+    n_hidden = _hidden_vertices(subset, work.facing, visible, work.hidden_list) \
+        if terms.hidden > 0.0 else 0
+    w_hidden = terms.hidden / (n_samples * terms.sigma_hidden ** 2)
     n_merged = 0
+    n_pulled = 0
     q = np.empty(3)
     for s in range(n_samples):
         q[0], q[1], q[2] = samples[s, 0], samples[s, 1], samples[s, 2]
         i = _nearest_in_window(work.zid, work.visible, verts, q, image.fx, image.fy, image.cx,
                                image.cy, window)
-        if i < 0:
+        dx = dy = dz = np.inf
+        if i >= 0:
+            dx, dy, dz = verts[i, 0] - q[0], verts[i, 1] - q[1], verts[i, 2] - q[2]
+        if dx * dx + dy * dy + dz * dz > gate2:   # unexplained: the outlier's price
             e += 1.0
-            continue
-        dx, dy, dz = verts[i, 0] - q[0], verts[i, 1] - q[1], verts[i, 2] - q[2]
-        if dx * dx + dy * dy + dz * dz > gate2:
-            e += 1.0
+            if terms.hidden > 0.0:
+                e_hidden, n_pulled = _hidden_pull(q, verts, work.hidden_list, n_hidden, terms,
+                                                  w_hidden, rows, work.hid_w, work.hid_r,
+                                                  merged, n_merged + n_pulled, e_hidden,
+                                                  n_pulled)
             continue
         r = normals[i, 0] * dx + normals[i, 1] * dy + normals[i, 2] * dz
         rho, rw = _rho(r * r / terms.sigma_data ** 2)
@@ -490,17 +502,66 @@ def _data_term(image, terms, work, energies, rows):
         # Rows of one vertex share g (its normal): Σ w_s J r_s = J Σ w_s r_s and
         # Σ w_s J Jᵀ = (Σ w_s) J Jᵀ, so they enter as one row.
         if acc_w[i] == 0.0:
-            merged[n_merged] = i
+            merged[n_merged + n_pulled] = i
             n_merged += 1
         acc_w[i] += weight * rw
         acc_r[i] += weight * rw * r
-    for k in range(n_merged):
+    for k in range(n_merged + n_pulled):
         i = merged[k]
-        add_row(*log, i, normals[i, 0], normals[i, 1], normals[i, 2], acc_r[i] / acc_w[i],
-                acc_w[i])
-        acc_w[i] = 0.0
-        acc_r[i] = 0.0
+        if acc_w[i] > 0.0:
+            add_row(*log, i, normals[i, 0], normals[i, 1], normals[i, 2], acc_r[i] / acc_w[i],
+                    acc_w[i])
+            acc_w[i] = 0.0
+            acc_r[i] = 0.0
+        if work.hid_w[i] > 0.0:   # point-to-point: one row per axis
+            w = work.hid_w[i]
+            add_row(*log, i, 1.0, 0.0, 0.0, work.hid_r[i, 0] / w, w)
+            add_row(*log, i, 0.0, 1.0, 0.0, work.hid_r[i, 1] / w, w)
+            add_row(*log, i, 0.0, 0.0, 1.0, work.hid_r[i, 2] / w, w)
+            work.hid_w[i] = 0.0
+            work.hid_r[i, 0] = work.hid_r[i, 1] = work.hid_r[i, 2] = 0.0
     energies[E_DATA] = terms.data * e / n_samples
+    energies[E_HIDDEN] = terms.hidden * e_hidden / n_samples
+
+
+@nb.njit(cache=True)
+def _hidden_vertices(subset, facing, visible, out):
+    """The subset's vertices that face the camera but are hidden (into out); their count."""
+    n = 0
+    for s in range(subset.shape[0]):
+        i = subset[s]
+        if facing[i] and not visible[i]:
+            out[n] = i
+            n += 1
+    return n
+
+
+@nb.njit(cache=True, inline="always")
+def _hidden_pull(q, verts, hidden, n_hidden, terms, weight, rows, hid_w, hid_r, merged,
+                 n_listed, e, n_pulled):
+    """One unexplained sample q: ρ(|v - q|/σ_hidden) of the nearest hidden vertex v
+    within gate_hidden (1 without one), its rows summed per vertex in hid_w/hid_r
+    (the vertex listed in merged[n_listed] when new).  Returns (e, n_pulled)."""
+    best = -1
+    best_d = terms.gate_hidden ** 2
+    for k in range(n_hidden):
+        i = hidden[k]
+        d = (verts[i, 0] - q[0]) ** 2 + (verts[i, 1] - q[1]) ** 2 + (verts[i, 2] - q[2]) ** 2
+        if d <= best_d:
+            best, best_d = i, d
+    if best < 0:
+        return e + 1.0, n_pulled
+    rho, rw = _rho(best_d / terms.sigma_hidden ** 2)
+    if rows:
+        if hid_w[best] == 0.0:
+            merged[n_listed] = best
+            n_pulled += 1
+        w = weight * rw
+        hid_w[best] += w
+        hid_r[best, 0] += w * (verts[best, 0] - q[0])
+        hid_r[best, 1] += w * (verts[best, 1] - q[1])
+        hid_r[best, 2] += w * (verts[best, 2] - q[2])
+    return e + rho, n_pulled
 
 
 @nb.njit(cache=True, inline="always")

@@ -15,6 +15,9 @@ stage"):
   mask), which stops a limb from hiding beside the body;
 - data -> model: a spread subsample of the person's pixels, each to the
   nearest visible vertex, point-to-plane on the model's normal;
+- hidden pull: a sample no visible vertex explains pulls the nearest hidden
+  vertex (facing the camera, behind another part of the model) towards it,
+  which brings back a limb that went behind the head or torso;
 - the IMU orientation term of hdbi, joint limits as a smooth penalty, and a
   temporal term towards the velocity-predicted pose.
 
@@ -38,7 +41,7 @@ from common.skeleton import LIMITS, N_PARAMS
 from common.tracker.energy import (EnergyError, PoseModel, check_orient, check_params,
                                    coarse_vertices)
 
-TERM_NAMES = ("model", "silhouette", "data", "orient", "temporal", "limits")
+TERM_NAMES = ("model", "silhouette", "data", "orient", "temporal", "limits", "hidden")
 
 
 @dataclass(frozen=True)
@@ -54,7 +57,12 @@ class DenseWeights:
     are the largest misfit a right association shows (10 cm in depth, 15 cm
     in space); σ_orient = 0.1 is the chord of ~6°, an IMU's orientation error
     after its mounting; the temporal scales are what a body part moves
-    beyond its predicted path in one frame at 30 Hz.
+    beyond its predicted path in one frame at 30 Hz.  The hidden pull's scale
+    is a forearm's length (30 cm: how far a limb gone behind another part
+    lies from the pixels it should explain) and its gate an arm's reach
+    (80 cm); its weight is per row 1/22 of a seen vertex's data row
+    (λ/σ² = 111 against 2,500), a gentle pull on parts no other data term
+    holds (docs/benchmark.md, "The hidden pull", for the weights tried).
     """
     model: float = 1.0            # model -> data, point-to-plane
     sigma_model: float = 0.02     # m
@@ -64,6 +72,9 @@ class DenseWeights:
     data: float = 1.0             # data -> model, point-to-plane
     sigma_data: float = 0.02      # m
     gate_data: float = 0.15       # m, to the nearest visible vertex
+    hidden: float = 10.0          # samples no seen vertex explains pull hidden model parts
+    sigma_hidden: float = 0.3     # m
+    gate_hidden: float = 0.8      # m, to the nearest hidden vertex
     orient: float = 0.5           # the IMUs' bone axes (hdbi's sensors)
     sigma_orient: float = 0.1     # chord of a unit axis (~6°)
     temporal: float = 0.02        # towards the velocity-predicted pose
@@ -170,7 +181,9 @@ def new_work(model: PoseModel, surface: kernel.Surface, intr: Intrinsics,
         row_vertex=np.empty(n_log, np.int32), row_g=np.empty((n_log, 3)),
         row_rw=np.empty((n_log, 2)), n_rows=np.zeros(1, np.int64),
         h=np.empty((p, p)), b=np.empty(p), h_try=np.empty((p, p)), b_try=np.empty(p),
-        terms=np.empty(kernel.N_TERMS), terms_try=np.empty(kernel.N_TERMS))
+        terms=np.empty(kernel.N_TERMS), terms_try=np.empty(kernel.N_TERMS),
+        hidden_list=np.empty(len(surface.subset), np.int32), hid_w=np.zeros(nv),
+        hid_r=np.zeros((nv, 3)))
 
 
 class DenseImage:
@@ -301,6 +314,7 @@ def _check(p: DenseParams) -> None:
         bad.append("velocity_decay in [0, 1]")
     w = p.weights
     sigmas = ("sigma_model", "gate_model", "sigma_sil", "sigma_data", "gate_data",
+              "sigma_hidden", "gate_hidden",
               "sigma_orient", "sigma_rot", "sigma_trans", "limit_margin", "visible_tol")
     bad += [n for n in sigmas if not (math.isfinite(getattr(w, n)) and getattr(w, n) > 0)]
     bad += [n for n in TERM_NAMES if not (math.isfinite(getattr(w, n)) and getattr(w, n) >= 0)]

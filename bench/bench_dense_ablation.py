@@ -1,0 +1,67 @@
+"""What each term of the dense energy buys: the benchmark's recordings tracked with
+variant ``dense`` as configured, then with one term's weight set to 0 at a time.
+
+Run: .venv/bin/python bench/bench_dense_ablation.py [--recordings DIR] [--db FILE]
+                                                   [--terms model hidden ...] [--jobs N]
+
+``--recordings`` defaults to the benchmark's (``bench/benchmark.py`` writes them),
+``--db`` to the cached default database.  Prints a markdown table of the mean
+joint error (mm) per sequence and setting, and the mean over the sequences.
+``--jobs 2`` tracks two settings at a time (accuracy only: the frames/s of
+parallel runs are not comparable).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+from common import config
+from common.tracker.dense import DenseParams, DenseWeights
+
+TERMS = ("model", "silhouette", "data", "hidden", "orient", "temporal")
+
+
+def track_all(recordings: list[str], db_path: str | None, data: str, weights: DenseWeights
+              ) -> dict[str, float]:
+    """Mean joint error (mm) per recording with these dense weights."""
+    from common.tracker.database import PoseDatabase
+    from common.tracker.pipeline import TrackerSettings
+    from services.eval import track_recording
+
+    db = PoseDatabase.load(Path(db_path)) if db_path else PoseDatabase.load_or_build(data=data)
+    settings = TrackerSettings(dense=DenseParams(weights=weights))
+    return {Path(r).stem: track_recording(Path(r), db, "dense", Path(data),
+                                          settings=settings)["mean_mm"] for r in recordings}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--recordings", default=str(config.cache_dir() / "benchmark" / "recordings"))
+    ap.add_argument("--db", help="pose database (default: the cached default database)")
+    ap.add_argument("--data")
+    ap.add_argument("--terms", nargs="+", default=list(TERMS), choices=TERMS)
+    ap.add_argument("--jobs", type=int, default=1)
+    args = ap.parse_args()
+    recs = sorted(str(p) for p in Path(args.recordings).glob("*.rec"))
+    if not recs:
+        raise SystemExit(f"no recordings (*.rec) in {args.recordings}: run bench/benchmark.py")
+    data = str(config.data_dir(args.data))
+    settings = {"dense": DenseWeights()}
+    settings |= {f"no {t}": dataclasses.replace(DenseWeights(), **{t: 0.0}) for t in args.terms}
+    with ProcessPoolExecutor(max(1, args.jobs)) as pool:
+        futures = {name: pool.submit(track_all, recs, args.db, data, w)
+                   for name, w in settings.items()}
+        table = {name: f.result() for name, f in futures.items()}
+    names = list(table)
+    print("| sequence | " + " | ".join(names) + " |")
+    print("|---" * (len(names) + 1) + "|")
+    for seq in table["dense"]:
+        print(f"| {seq} | " + " | ".join(f"{table[n][seq]:.1f}" for n in names) + " |")
+    means = [sum(table[n].values()) / len(table[n]) for n in names]
+    print("| **mean** | " + " | ".join(f"{m:.1f}" for m in means) + " |")
+
+
+if __name__ == "__main__":
+    main()
