@@ -62,8 +62,11 @@ Surface = namedtuple("Surface", "normals0 subset top rigid dof_start dofs is_tra
 # Scratch of one solve (common.tracker.dense.new_work sizes it).
 # The row log (row_vertex int32[R], row_g f8[R,3], row_rw f8[R,2] value and
 # weight, n_rows int64[1]) holds the build's data rows (R: three per vertex of
-# the subset, the most a build makes: two silhouette rows and one merged
-# data -> model row).
+# the subset, the most a build makes: a seen vertex two silhouette rows and one
+# merged data -> model row, a hidden one the hidden pull's three).  The hidden
+# pull's scratch: hidden_list int32[M] this build's hidden vertices, and per
+# vertex the pull's summed weight hid_w f8[V] and weighted offset hid_r f8[V,3]
+# (zero between builds, as acc_w and acc_r of the data rows).
 Work = namedtuple("Work", "pos rot axes mats verts normals facing visible zbuf zid "
                           "acc_w acc_r merged jac touched stamp twist omega_row "
                           "omega joint_mark joint_list blocks block_b cross row_vertex row_g row_rw "
