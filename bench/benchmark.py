@@ -7,6 +7,12 @@ Synthesises each sequence once (cached in OUT/recordings, seed fixed), then
 runs ``fusepose eval`` for every variant and prints a markdown table of the
 mean joint error (mm) per sequence and variant, writing JSON and plots into OUT.
 
+``--set other`` runs eight further clips instead (``OTHER_SEQUENCES``: other
+kinds of motion, 10 s each), tracked with a database of every clip but the
+benchmark's and these eight, built once into OUT: a check of a choice made
+on the ten on motion it was not made on (docs/benchmark.md, "The hidden
+pull").  Its default OUT is ``.cache/benchmark-other``.
+
 Two database protocols:
 - ``holdout`` (default): the cached database, which holds no frame of any
   benchmark clip (``database.HOLDOUT``);
@@ -41,8 +47,21 @@ SEQUENCES = (
     ("d6_sideways", "cmu_mb/06/06_08.bvh.gz", 0.0, 2.8, "frontal"),
     ("d6_circle", "cmu_mb/03/03_03.bvh.gz", 0.0, 20.0, "turning"),
 )
+# The second set (``--set other``): none of its clips is in the benchmark or in its
+# database; groups measured as above.
+OTHER_SEQUENCES = (
+    ("v_wash", "cmu_daz/14/14_12.bvh.gz", 0.0, 10.0, "frontal"),
+    ("v_jacks", "cmu_daz/13/13_31.bvh.gz", 0.0, 10.0, "frontal"),
+    ("v_stool_chin", "cmu_daz/14/14_30.bvh.gz", 5.0, 10.0, "turning"),
+    ("v_arabesque", "cmu_mb/05/05_04.bvh.gz", 0.0, 10.0, "turning"),
+    ("v_dribble", "cmu_mb/06/06_13.bvh.gz", 5.0, 10.0, "turning"),
+    ("v_laugh", "cmu_daz/13/13_15.bvh.gz", 0.0, 10.0, "frontal"),
+    ("v_reach", "cmu_daz/13/13_10.bvh.gz", 0.0, 10.0, "frontal"),
+    ("v_jete", "cmu_mb/05/05_18.bvh.gz", 0.0, 10.0, "frontal"),
+)
 VARIANTS = ("hdb", "odb", "idb", "depth", "imu", "hdbi", "hdbr", "dense")
 SEED = 2013
+OTHER_SEED = 7
 TURNED_DEG = 45.0
 MARGIN_S = 1.0  # paper protocol: frames this close to a benchmark window stay out
 
@@ -63,19 +82,35 @@ def fusepose(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "services.cli", *args], check=True)
 
 
-def make_recordings(out: Path, data: str | None, synth_options: tuple[str, ...] = ()) -> list[Path]:
-    """The ten sequences' recordings in OUT/recordings, synthesised once (with
+def make_recordings(out: Path, data: str | None, synth_options: tuple[str, ...] = (),
+                    sequences=SEQUENCES, seed: int = SEED) -> list[Path]:
+    """The sequences' recordings in OUT/recordings, synthesised once (with
     ``synth_options``, e.g. ("--imu-drift", "30"), when given)."""
     recs = []
-    for name, clip, start, seconds, _ in SEQUENCES:
+    for name, clip, start, seconds, _ in sequences:
         rec = out / "recordings" / f"{name}.rec"
         if not rec.exists():
             rec.parent.mkdir(parents=True, exist_ok=True)
             extra = (["--data", data] if data else []) + list(synth_options)
-            fusepose("synth", clip, "-o", str(rec), "--seed", str(SEED), "--start",
+            fusepose("synth", clip, "-o", str(rec), "--seed", str(seed), "--start",
                      str(max(start, 1 / 120)), "--seconds", str(seconds), *extra)
         recs.append(rec)
     return recs
+
+
+def other_database(out: Path, data: str | None) -> Path:
+    """The database of ``--set other``: every clip but the benchmark's and the set's,
+    built once into OUT."""
+    from common.tracker.database import HOLDOUT, PoseDatabase, clip_files
+
+    path = out / "posedb-other.npz"
+    if not path.exists():
+        kept = {Path(clip).name[:-len(".bvh.gz")] for _, clip, _, _, _ in OTHER_SEQUENCES}
+        names = [n for n in clip_files(config.data_dir(data)) if n not in HOLDOUT and n not in kept]
+        print(f"set other: a database of {len(names)} clips (without the benchmark's and "
+              f"the set's)")
+        PoseDatabase.build(data, clips=names).save(path)
+    return path
 
 
 def outside_windows(db, margin_s: float = MARGIN_S):
@@ -114,7 +149,9 @@ def paper_database(out: Path, data: str | None) -> Path:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--out", default=str(config.cache_dir() / "benchmark"))
+    ap.add_argument("--set", choices=("benchmark", "other"), default="benchmark",
+                    help="the ten sequences, or the eight other clips (module doc)")
+    ap.add_argument("--out", help="results (default .cache/benchmark, or benchmark-other)")
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS))
     ap.add_argument("--data")
     ap.add_argument("--protocol", choices=("holdout", "paper"), default="holdout",
@@ -131,11 +168,16 @@ def main() -> None:
     ap.add_argument("--eval-option", action="append", default=[], metavar="OPT",
                     help="passed on to fusepose eval (repeatable), e.g. --eval-option=--drift-correction")
     args = ap.parse_args()
-    out = Path(args.out)
+    other = args.set == "other"
+    if other and args.protocol == "paper":
+        ap.error("--set other has its own database: no --protocol paper")
+    out = Path(args.out or config.cache_dir() / ("benchmark-other" if other else "benchmark"))
+    sequences = OTHER_SEQUENCES if other else SEQUENCES
     synth = [(f"--{k.replace('_', '-')}", str(v)) for k, v in
              (("depth_noise", args.depth_noise), ("imu_drift", args.imu_drift),
               ("imu_mount", args.imu_mount), ("body", args.body)) if v is not None]
-    recs = make_recordings(out, args.data, tuple(x for pair in synth for x in pair))
+    recs = make_recordings(out, args.data, tuple(x for pair in synth for x in pair),
+                           sequences, OTHER_SEED if other else SEED)
     if args.groups:
         for rec in recs:
             print(f"{rec.stem:<14} {turned_share(rec):.2f} of frames > {TURNED_DEG:.0f}° off frontal")
@@ -144,13 +186,15 @@ def main() -> None:
     if args.protocol == "paper":
         extra += ["--db", str(paper_database(out, args.data))]
         out = out / "paper"
+    if other:
+        extra += ["--db", str(other_database(out, args.data))]
     for v in args.variants:
         fusepose("eval", *map(str, recs), "--variant", v, "--json", str(out / f"{v}.json"),
                  "--plots", str(out / "plots"), *extra)
     # Every variant measured so far, so a partial rerun still prints the whole table.
     table = {v: json.loads((out / f"{v}.json").read_text()) for v in VARIANTS
              if (out / f"{v}.json").exists()}
-    print_table(table)
+    print_table(table, sequences)
 
 
 def _error(variant: str, seq: dict) -> float:
@@ -158,9 +202,9 @@ def _error(variant: str, seq: dict) -> float:
     return seq["root_relative_mean_mm"] if variant == "imu" else seq["mean_mm"]
 
 
-def print_table(table: dict) -> None:
-    names = [s[0] for s in SEQUENCES]
-    groups = {s[0]: s[4] for s in SEQUENCES}
+def print_table(table: dict, sequences=SEQUENCES) -> None:
+    names = [s[0] for s in sequences]
+    groups = {s[0]: s[4] for s in sequences}
     print("| sequence | group | " + " | ".join(table) + " |")
     print("|---|---|" + "---|" * len(table))
     for n in names:
