@@ -64,13 +64,15 @@ Surface = namedtuple("Surface", "normals0 subset top rigid dof_start dofs is_tra
 # weight, n_rows int64[1]) holds the build's data rows (R: three per vertex of
 # the subset, the most a build makes: a seen vertex two silhouette rows and one
 # merged data -> model row, a hidden one the hidden pull's three).  The hidden
-# pull's scratch: hidden_list int32[M] this build's hidden vertices, and per
+# pull's scratch: hidden_list int32[M] this build's hidden vertices sorted by
+# height (hidden_height f8[M] their heights), and per
 # vertex the pull's summed weight hid_w f8[V] and weighted offset hid_r f8[V,3]
 # (zero between builds, as acc_w and acc_r of the data rows).
 Work = namedtuple("Work", "pos rot axes mats verts normals facing visible zbuf zid "
                           "acc_w acc_r merged jac touched stamp twist omega_row "
                           "omega joint_mark joint_list blocks block_b cross row_vertex row_g row_rw "
-                          "n_rows h b h_try b_try terms terms_try hidden_list hid_w hid_r")
+                          "n_rows h b h_try b_try terms terms_try hidden_list hidden_height hid_w "
+                          "hid_r")
 
 # Indices of the per-term energies in Work.terms.
 E_MODEL, E_SIL, E_DATA, E_ORIENT, E_TEMPORAL, E_LIMITS, E_HIDDEN = range(7)
@@ -476,8 +478,8 @@ def _data_term(image, terms, subset, work, energies, rows):
     samples, normals = image.samples, work.normals
     acc_w, acc_r, merged = work.acc_w, work.acc_r, work.merged
     log = work.row_vertex, work.row_g, work.row_rw, work.n_rows
-    n_hidden = _hidden_vertices(subset, work.facing, visible, work.hidden_list) \
-        if terms.hidden > 0.0 else 0
+    n_hidden = _hidden_vertices(subset, work.facing, visible, verts, work.hidden_list,
+                                work.hidden_height) if terms.hidden > 0.0 else 0
     w_hidden = terms.hidden / (n_samples * terms.sigma_hidden ** 2)
     n_merged = 0
     n_pulled = 0
@@ -492,7 +494,8 @@ def _data_term(image, terms, subset, work, energies, rows):
         if dx * dx + dy * dy + dz * dz > gate2:   # unexplained: the outlier's price
             e += 1.0
             if terms.hidden > 0.0:
-                e_hidden, n_pulled = _hidden_pull(q, verts, work.hidden_list, n_hidden, terms,
+                e_hidden, n_pulled = _hidden_pull(q, verts, work.hidden_list,
+                                                  work.hidden_height, n_hidden, terms,
                                                   w_hidden, rows, work.hid_w, work.hid_r,
                                                   merged, n_merged + n_pulled, e_hidden,
                                                   n_pulled)
@@ -528,30 +531,42 @@ def _data_term(image, terms, subset, work, energies, rows):
 
 
 @nb.njit(cache=True)
-def _hidden_vertices(subset, facing, visible, out):
-    """The subset's vertices that face the camera but are hidden (into out); their count."""
+def _hidden_vertices(subset, facing, visible, verts, out, height):
+    """The subset's vertices that face the camera but are hidden, into out sorted by
+    height (verts[:, 1], into ``height``); their count."""
     n = 0
     for s in range(subset.shape[0]):
         i = subset[s]
         if facing[i] and not visible[i]:
             out[n] = i
             n += 1
+    order = np.argsort(verts[out[:n], 1])
+    out[:n] = out[:n][order]
+    for k in range(n):
+        height[k] = verts[out[k], 1]
     return n
 
 
 @nb.njit(cache=True, inline="always")
-def _hidden_pull(q, verts, hidden, n_hidden, terms, weight, rows, hid_w, hid_r, merged,
+def _hidden_pull(q, verts, hidden, height, n_hidden, terms, weight, rows, hid_w, hid_r, merged,
                  n_listed, e, n_pulled):
     """One unexplained sample q: ρ(|v - q|/σ_hidden) of the nearest hidden vertex v
     within gate_hidden (1 without one), its rows summed per vertex in hid_w/hid_r
-    (the vertex listed in merged[n_listed] when new).  Returns (e, n_pulled)."""
+    (the vertex listed in merged[n_listed] when new).  Returns (e, n_pulled).
+
+    The search walks out from q's height through the hidden vertices sorted by
+    height and stops on each side once the height difference alone exceeds the best."""
     best = -1
     best_d = terms.gate_hidden ** 2
-    for k in range(n_hidden):
-        i = hidden[k]
-        d = (verts[i, 0] - q[0]) ** 2 + (verts[i, 1] - q[1]) ** 2 + (verts[i, 2] - q[2]) ** 2
-        if d <= best_d:
-            best, best_d = i, d
+    start = np.searchsorted(height[:n_hidden], q[1])
+    for step in (-1, 1):
+        k = start - 1 if step < 0 else start
+        while 0 <= k < n_hidden and (height[k] - q[1]) ** 2 <= best_d:
+            i = hidden[k]
+            d = (verts[i, 0] - q[0]) ** 2 + (verts[i, 1] - q[1]) ** 2 + (verts[i, 2] - q[2]) ** 2
+            if d <= best_d:
+                best, best_d = i, d
+            k += step
     if best < 0:
         return e + 1.0, n_pulled
     rho, rw = _rho(best_d / terms.sigma_hidden ** 2)

@@ -182,7 +182,8 @@ def new_work(model: PoseModel, surface: kernel.Surface, intr: Intrinsics,
         row_rw=np.empty((n_log, 2)), n_rows=np.zeros(1, np.int64),
         h=np.empty((p, p)), b=np.empty(p), h_try=np.empty((p, p)), b_try=np.empty(p),
         terms=np.empty(kernel.N_TERMS), terms_try=np.empty(kernel.N_TERMS),
-        hidden_list=np.empty(len(surface.subset), np.int32), hid_w=np.zeros(nv),
+        hidden_list=np.empty(len(surface.subset), np.int32),
+        hidden_height=np.empty(len(surface.subset)), hid_w=np.zeros(nv),
         hid_r=np.zeros((nv, 3)))
 
 
