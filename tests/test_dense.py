@@ -210,6 +210,44 @@ def test_normal_equations_match_finite_differences(scene, terms):
                                               scene.image)
 
 
+def nearest_by_brute_force(work, q, fx, fy, cx, cy, reach):
+    """The seen vertex nearest to q among the front-most splats of every z-buffer cell
+    within round(reach / cell) cells of q's own (1 to MAX_WINDOW); -1 if none."""
+    h, w = work.zid.shape
+    scale = w / (2 * cx + 1)
+    u = int(np.floor((cx - fx * q[0] / q[2] + 0.5) * scale))
+    v = int(np.floor((cy - fy * q[1] / q[2] + 0.5) * scale))
+    if not (0 <= u < w and 0 <= v < h):
+        return -1, 0
+    r = int(np.clip(round(reach / ((2 * cx + 1) / w * q[2] / fx)), 1, kernel.MAX_WINDOW))
+    ids = work.zid[max(v - r, 0):v + r + 1, max(u - r, 0):u + r + 1].ravel()
+    ids = ids[ids >= 0]
+    ids = ids[work.visible[ids]]
+    if not len(ids):
+        return -1, r
+    return int(ids[np.argmin(((work.verts[ids] - q) ** 2).sum(axis=1))]), r
+
+
+def test_data_association_matches_a_brute_force_search(scene):
+    """Each sample's vertex (the projective ring search with its early stop) is the nearest
+    seen vertex of the window a brute-force search over the z-buffer's cells finds, at
+    the person's depth and nearer the camera, where the window spans more cells."""
+    solver = solver_with(scene, data=1.0)
+    built(solver, solver.limit(scene.start), scene.image)
+    w, im, reach = solver.work, scene.image, solver.params.data_reach
+    rng = np.random.default_rng(11)
+    pts = im.samples[rng.choice(len(im.samples), 300, replace=False)]
+    pts = np.concatenate([pts, pts[:100] * 0.5, pts[:100] * 0.25])
+    windows = set()
+    for q in np.ascontiguousarray(pts):
+        got = kernel._nearest_in_window(w.zid, w.visible, w.verts, q, im.fx, im.fy, im.cx,
+                                        im.cy, reach)
+        want, r = nearest_by_brute_force(w, q, im.fx, im.fy, im.cx, im.cy, reach)
+        windows.add(r)
+        assert got == want
+    assert len(windows) >= 3   # the window follows the depth
+
+
 def unexplained_samples(scene, solver, x, n=150):
     """Points at least 0.2 m from every vertex seen in pose x and within 0.5 m of a
     hidden one (facing the camera, behind another part): samples no seen vertex

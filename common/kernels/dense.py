@@ -49,7 +49,7 @@ Image = namedtuple("Image", "mask z normals normal_seen frame near_v near_u box 
 Terms = namedtuple("Terms", "model sigma_model gate_model silhouette sigma_sil data sigma_data "
                             "gate_data hidden sigma_hidden gate_hidden orient sigma_orient "
                             "temporal sigma_rot sigma_trans limits limit_margin visible_tol "
-                            "data_window")
+                            "data_reach")
 
 # The body's constant data: rest normals f8[V,3]; the vertices whose model -> data
 # rows are evaluated, subset int32[M] (spread over the mesh); per vertex its top
@@ -73,6 +73,11 @@ Work = namedtuple("Work", "pos rot axes mats verts normals facing visible zbuf z
                           "omega joint_mark joint_list blocks block_b cross row_vertex row_g row_rw "
                           "n_rows h b h_try b_try terms terms_try hidden_list hidden_height hid_w "
                           "hid_r")
+
+# The data -> model search's largest window, in z-buffer cells either side: nearer the
+# camera than where the reach spans it (0.7 m for 4 cm at 320x240) the reach shrinks,
+# so a sample's search stays bounded.
+MAX_WINDOW = 8
 
 # Indices of the per-term energies in Work.terms.
 E_MODEL, E_SIL, E_DATA, E_ORIENT, E_TEMPORAL, E_LIMITS, E_HIDDEN = range(7)
@@ -471,7 +476,6 @@ def _data_term(image, terms, subset, work, energies, rows):
         return
     weight = terms.data / (n_samples * terms.sigma_data ** 2)
     verts, visible = work.verts, work.visible
-    window = int(terms.data_window)
     e = 0.0
     e_hidden = 0.0
     gate2 = terms.gate_data ** 2
@@ -487,7 +491,7 @@ def _data_term(image, terms, subset, work, energies, rows):
     for s in range(n_samples):
         q[0], q[1], q[2] = samples[s, 0], samples[s, 1], samples[s, 2]
         i = _nearest_in_window(work.zid, work.visible, verts, q, image.fx, image.fy, image.cx,
-                               image.cy, window)
+                               image.cy, terms.data_reach)
         dx = dy = dz = np.inf
         if i >= 0:
             dx, dy, dz = verts[i, 0] - q[0], verts[i, 1] - q[1], verts[i, 2] - q[2]
@@ -583,9 +587,10 @@ def _hidden_pull(q, verts, hidden, height, n_hidden, terms, weight, rows, hid_w,
 
 
 @nb.njit(cache=True, inline="always")
-def _nearest_in_window(zid, visible, verts, q, fx, fy, cx, cy, radius):
-    """The seen vertex nearest to q among the front-most splats within ``radius``
-    z-buffer cells of q's own cell; -1 if there is none.
+def _nearest_in_window(zid, visible, verts, q, fx, fy, cx, cy, reach):
+    """The seen vertex nearest to q among the front-most splats of the z-buffer cells
+    within ``reach`` metres of q's own (at q's depth: round(reach / cell) cells, 1 to
+    MAX_WINDOW); -1 if there is none.
 
     Rings of growing radius; a vertex in ring r lies at least (r - 1) cells
     (at q's depth) beside q, so the search stops once that exceeds the best.
@@ -595,6 +600,7 @@ def _nearest_in_window(zid, visible, verts, q, fx, fy, cx, cy, radius):
         return -1
     h, w = zid.shape
     cell_m = (2.0 * cx + 1.0) / w * q[2] / fx
+    radius = min(max(int(round(reach / cell_m)), 1), MAX_WINDOW)
     best = -1
     best_d = np.inf
     for r in range(radius + 1):

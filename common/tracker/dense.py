@@ -93,7 +93,9 @@ class DenseParams:
     n_samples: int = 1000         # data -> model samples (about; a regular pixel grid)
     subset_cell: float = 0.03     # m: one model -> data vertex per cube of this edge (rest mesh)
     zbuf_scale: int = 2           # the visibility z-buffer at 1/this of the image
-    data_window: int = 4          # z-buffer cells around a sample searched for its vertex
+    data_reach: float = 0.04      # m beside a sample searched for its vertex: about the
+                                  #   subset's spacing, so a sample meets its own surface patch,
+                                  #   not a part beside it (docs/benchmark.md)
     normal_step: int = 2          # px between the neighbours a normal is taken from
     normal_jump: float = 0.05     # m: a larger depth step is an edge, not the surface
     silhouette_margin: int = 40   # px around the person where nearest person pixels are
@@ -256,7 +258,7 @@ class DenseSolver:
         self.params = params
         self.surface = surface_of(model, params.subset_cell)
         self.terms = kernel.Terms(*(float(v) for v in astuple(params.weights)),
-                                  float(params.data_window))
+                                  float(params.data_reach))
         self.work = new_work(model, self.surface, intr, params)
         self._lo = np.ascontiguousarray(LIMITS[:, 0])
         self._hi = np.ascontiguousarray(LIMITS[:, 1])
@@ -306,10 +308,10 @@ class DenseSolver:
 def _check(p: DenseParams) -> None:
     if not isinstance(p, DenseParams):
         raise EnergyError(f"dense settings must be a DenseParams, got {type(p).__name__}")
-    bad = [n for n in ("n_iter", "n_samples", "zbuf_scale", "normal_step", "data_window",
+    bad = [n for n in ("n_iter", "n_samples", "zbuf_scale", "normal_step",
                        "silhouette_margin")
            if not (isinstance(getattr(p, n), int) and getattr(p, n) >= (0 if n == "n_iter" else 1))]
-    bad += [n for n in ("damping", "tol", "subset_cell", "normal_jump")
+    bad += [n for n in ("damping", "tol", "subset_cell", "normal_jump", "data_reach")
             if not (math.isfinite(getattr(p, n)) and getattr(p, n) > 0)]
     if not 0.0 <= p.velocity_decay <= 1.0:
         bad.append("velocity_decay in [0, 1]")

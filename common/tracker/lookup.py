@@ -249,15 +249,22 @@ class LookupStage:
         self._trees = trees
         self.eps_bar = EpsBar()
 
+    def reads_extrema(self, aligned: bool) -> bool:
+        """Whether a frame's lookup searches the optical index (so needs stage 2's
+        extrema): always without an inertial hit, every frame only if the variant asks."""
+        v = self.variant
+        return not (aligned and v.inertial_lookup) or v.optical_lookup
+
     def __call__(self, ext, centroid, heading: float, imu_quats=None, ok=None) -> LookupResult:
-        """``ext``: the frame's geodesic extrema; ``imu_quats``: the IMU readings once
-        t0 aligned them (None before, or without IMUs); ``ok``: which of them are there
-        (None: all; a missing one is left out of both lookups and Eq. 7)."""
+        """``ext``: the frame's geodesic extrema (None where :meth:`reads_extrema` said
+        they are not needed); ``imu_quats``: the IMU readings once t0 aligned them (None
+        before, or without IMUs); ``ok``: which of them are there (None: all; a missing
+        one is left out of both lookups and Eq. 7)."""
         v = self.variant
         hit_i = inertial_lookup(self.adb, imu_quats, ok) \
             if imu_quats is not None and v.inertial_lookup else None
         hit_o = None
-        if len(ext.points) >= _N and (hit_i is None or v.optical_lookup):
+        if ext is not None and len(ext.points) >= _N and (hit_i is None or v.optical_lookup):
             tree = self._trees(heading) if self._trees is not None else self.adb.optical_tree
             hit_o = optical_lookup(self.adb, ext.points, centroid, heading, tree)
         if hit_i is None:

@@ -211,10 +211,12 @@ class Tracker:
         if seg.n < self.settings.min_points:
             return self._lost(FrameTrace(seg.n, timings_ms=clock.laps_ms()))
         # 2 geodesic extrema: the sparse energy's n_extrema, the lookup's first five else
-        # (each extremum depends only on those before it, so the five are the same)
+        # (each extremum depends only on those before it, so the five are the same), none
+        # when neither reads them
         sparse = var.generative == "sparse"
         n_ext = self.settings.n_extrema if sparse else N_EPS
-        ext = geodesic_extrema(seg.mask, seg.points, n_extrema=n_ext)
+        ext = geodesic_extrema(seg.mask, seg.points, n_extrema=n_ext) \
+            if sparse or self.lookup.reads_extrema(aligned) else None
         obs = observe(seg.points, ext.points, n_extrema=n_ext) if sparse else None
         clock.lap("extrema")
         # 3 global orientation: the root IMU after t0, the torso plane before

@@ -45,8 +45,9 @@ _ALL = (
     Variant("hdb", "the full method (paper's hDB): both lookups chosen by Eq. 8"),
     Variant("hdbi", "hdb with the IMUs' orientations in the local optimisation's energy",
             orientation_term=True),
-    Variant("dense", "hdbi's stages with the dense generative stage: the model against "
-                     "every visible pixel, the silhouette and the IMU axes", orientation_term=True,
+    Variant("dense", "the dense generative stage: the model against every visible pixel, "
+                     "the silhouette and the IMU axes, started from the inertial hit and "
+                     "the last pose", orientation_term=True, optical_lookup=False,
             generative="dense"),
     Variant("hdbr", "hdb whose optical lookup searches the poses' rendered extrema",
             optical_index="rendered"),

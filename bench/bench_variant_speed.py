@@ -1,0 +1,77 @@
+"""Whole-pipeline speed of tracker variants, measured in turns on the same recordings.
+
+Tracks each recording with every variant in turn (sequence by sequence, so a
+slow stretch of a shared machine hits the variants alike), for ``--rounds``
+rounds, as ``fusepose eval`` does (the tracking session's time per depth
+frame, JIT warm-up excluded).  Prints per round and variant the frames/s
+over all frames (frames / pipeline seconds) and the mean stage times, then
+per variant the median and the best round, and the ratio of their frame
+times per round (the figure least moved by the machine's load).
+
+Run it pinned to one core:
+``taskset -c 0 .venv/bin/python bench/bench_variant_speed.py --variants hdbi dense``
+(default recordings: the benchmark's, ``bench/benchmark.py`` makes them).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common import config
+from common.tracker.database import PoseDatabase
+from common.tracker.variants import NAMES
+from services.eval import track_recording
+
+
+def one_round(recs, db, variants, data) -> dict:
+    """Per variant: (frames, seconds, stage ms summed over frames)."""
+    out = {v: [0, 0.0, {}] for v in variants}
+    for rec in recs:
+        for v in variants:
+            o = track_recording(rec, db, v, data)
+            n = o["frames_total"]
+            acc = out[v]
+            acc[0] += n
+            acc[1] += n / o["fps"]
+            for stage, ms in o["stage_ms"].items():
+                acc[2][stage] = acc[2].get(stage, 0.0) + ms * n
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variants", nargs="+", default=["hdbi", "dense"], choices=NAMES)
+    ap.add_argument("--recordings", type=Path,
+                    default=config.cache_dir() / "benchmark/recordings")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--data", help="data folder (default: $FUSEPOSE_DATA or ../shared/data)")
+    args = ap.parse_args(argv)
+    recs = sorted(args.recordings.glob("*.rec"))
+    if not recs:
+        raise SystemExit(f"no recordings in {args.recordings}: run bench/benchmark.py first")
+    data = config.data_dir(args.data)
+    db = PoseDatabase.load_or_build(data=data)
+    fps = {v: [] for v in args.variants}
+    started = time.perf_counter()
+    for k in range(args.rounds):
+        res = one_round(recs, db, args.variants, data)
+        for v, (n, secs, stages) in res.items():
+            fps[v].append(n / secs)
+            per_stage = " ".join(f"{s} {ms / n:.2f}" for s, ms in stages.items())
+            print(f"round {k + 1} {v:6s} {n / secs:6.1f} frames/s  ms: {per_stage}", flush=True)
+    print(f"\n{len(recs)} recordings, {args.rounds} rounds, "
+          f"{time.perf_counter() - started:.0f} s")
+    for v, f in fps.items():
+        print(f"{v:6s} frames/s median {np.median(f):6.1f}  best {max(f):6.1f}  "
+              f"rounds {' '.join(f'{x:.1f}' for x in f)}")
+    base = args.variants[0]
+    for v in args.variants[1:]:
+        ratio = [fb / fv for fb, fv in zip(fps[base], fps[v])]
+        print(f"{v} frame time / {base}'s per round: {' '.join(f'{r:.2f}' for r in ratio)}")
+
+
+if __name__ == "__main__":
+    main()
