@@ -211,8 +211,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--body", default="*", metavar="SENSOR",
                    help="the IMU set to pair with it ({prefix}/imu/SENSOR; default: every one)")
     p.add_argument("--variant", choices=VARIANTS, default=DEFAULT_VARIANT,
-                   help=f"tracker variant (default: {DEFAULT_VARIANT}; dense is the most "
-                        "accurate, at 80-125 frames/s against the 120 frames/s budget; "
+                   help=f"tracker variant (default: {DEFAULT_VARIANT}, the most accurate; "
                         "hdb is the paper's method; docs/benchmark.md)")
     g = p.add_argument_group("actor (the person's skeleton; default: calibrated from the first "
                              "seconds of depth in which the whole body is seen, the info's "

@@ -102,7 +102,11 @@ class CalibrationParams:
     # explain 0.2 % of the person's pixels in every frame; a split the data cannot see
     # (the elbow along a straight arm) then stays the template's.
     prior_weight: float = 0.001
-    dense: DenseParams = field(default_factory=DenseParams)
+    # The re-fits' dense settings: the tracker's, with the data term reaching 7 cm beside
+    # a sample (the tracker's 4 cm holds a body that fits): a trial body's limbs start
+    # farther from the person's, and the search was designed and measured with a window
+    # of that width (docs/benchmark.md, "Actor calibration").
+    dense: DenseParams = field(default_factory=lambda: DenseParams(data_reach=0.07))
 
     def __post_init__(self):
         bad = [n for n in ("seconds", "give_up_s") if not (math.isfinite(getattr(self, n))

@@ -61,9 +61,10 @@ _ALL = (
 VARIANTS: dict[str, Variant] = {v.name: v for v in _ALL}
 NAMES: tuple[str, ...] = tuple(VARIANTS)
 # The default of eval, tracker and demo: the most accurate variant that holds the budgets
-# of DESIGN §9 (dense is more accurate but not at 120 frames/s on every run, hdb is the
-# paper's method and less accurate; docs/benchmark.md).
-DEFAULT_VARIANT = "hdbi"
+# of DESIGN §9.  dense: about half hdbi's error on every set of recordings, at a frame cost
+# within 2-9 % of hdbi's (measured in turns); hdb is the paper's method (docs/benchmark.md,
+# "The default variant").
+DEFAULT_VARIANT = "dense"
 
 
 def variant(name: str) -> Variant:
