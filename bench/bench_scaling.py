@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import argparse
 import os
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -24,16 +26,23 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from bench_latency import start   # bench/ is this script's folder
 from common import config
 from common.net.transport import free_port, loopback_args, loopback_config, query_json
 from common.tracker.variants import DEFAULT_VARIANT
 from common.wire import schema
 
+ROOT = Path(__file__).resolve().parents[1]
 RECORDINGS = config.cache_dir() / "benchmark-base/recordings"
 ROUNDS = 3   # of each client count, alternating
 PERSONS = (("kinect0", "body0", RECORDINGS / "d5_pirouette.rec"),
            ("kinect1", "body1", RECORDINGS / "d6_circle.rec"))
+
+
+def start(logs: Path, name: str, *argv: str) -> subprocess.Popen:
+    """``fusepose ARGV`` as a child process, its output in ``logs/NAME.log``."""
+    log = open(logs / f"{name}.log", "w")
+    return subprocess.Popen([sys.executable, "-m", "services.cli", *argv], cwd=ROOT,
+                            stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
 
 
 def wait_ready(session, prefix: str, names) -> None:
