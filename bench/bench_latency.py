@@ -68,6 +68,7 @@ HOST_OF = {"depth": "sensor", "imu": "sensor", "tracker": "tracker", "client": "
 ROUTER_PORT = 7447
 NO_SHM = ["--cfg", "transport/shared_memory/enabled:false"]
 READY_TIMEOUT_S = 300.0   # the tracker's start-up: database, actor, warm-up (a bound on a hang)
+REPLAY_LEAD_S = 3.0   # the replay gateways play from this long after their start, both at once
 
 
 class Layout:
@@ -133,9 +134,11 @@ def run_once(layout: Layout, args, logs: Path) -> dict:
         if client.stdout.readline().strip() != "ready":
             raise RuntimeError(f"{layout.topology}: the tracker did not get ready "
                                f"(logs: {logs})")
+        start_at = repr(time.time() + REPLAY_LEAD_S)   # one clock shift for both streams
         for kind in ("depth", "imu"):
             start(kind, [*cli, "gateway", kind, "--source", "replay", "--recording",
-                         args.recording, "--loop", *layout.zenoh(kind)], other)
+                         args.recording, "--loop", "--start-at", start_at,
+                         *layout.zenoh(kind)], other)
         out, _ = client.communicate(timeout=args.warm + args.seconds + 60)
         return json.loads(out)
     finally:

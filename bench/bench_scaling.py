@@ -34,6 +34,7 @@ from common.wire import schema
 ROOT = Path(__file__).resolve().parents[1]
 RECORDINGS = config.cache_dir() / "benchmark-base/recordings"
 ROUNDS = 3   # of each client count, alternating
+REPLAY_LEAD_S = 3.0   # the replay gateways play from this long after their start, all at once
 PERSONS = (("kinect0", "body0", RECORDINGS / "d5_pirouette.rec"),
            ("kinect1", "body1", RECORDINGS / "d6_circle.rec"))
 
@@ -65,11 +66,13 @@ def two_trackers(logs: Path, prefix: str, net: list[str], port: int, args) -> No
                                str(rec), *net))
         with zenoh.open(conf) as session:
             wait_ready(session, prefix, ["trk0", "trk1"])
+            start_at = repr(time.time() + REPLAY_LEAD_S)   # one clock shift for all streams
             for camera, body, rec in PERSONS:
                 for kind, sensor in (("depth", camera), ("imu", body)):
                     procs.append(start(logs, f"{kind}-{sensor}", "gateway", kind, "--source",
                                        "replay", "--recording", str(rec), "--loop", "--sensor",
-                                       sensor, "--name", f"gw-{sensor}", *net))
+                                       sensor, "--start-at", start_at, "--name",
+                                       f"gw-{sensor}", *net))
             for k in range(2):
                 counts[k] = []
                 session.declare_subscriber(f"{prefix}/pose/trk{k}",
@@ -101,9 +104,11 @@ def many_clients(logs: Path, prefix: str, net: list[str], port: int, args) -> No
         conf = loopback_config(connect=[port], mode="client", shared_memory=False)
         with zenoh.open(conf) as probe:
             wait_ready(probe, prefix, ["trk"])
+            start_at = repr(time.time() + REPLAY_LEAD_S)
             for kind in ("depth", "imu"):
                 procs.append(start(logs, f"{kind}-1", "gateway", kind, "--source", "replay",
-                                   "--recording", str(rec), "--loop", *net))
+                                   "--recording", str(rec), "--loop", "--start-at", start_at,
+                                   *net))
             time.sleep(args.warm)
             # 1 and 16 clients taken in turns, so the machine's drift hits both alike
             runs = {1: [], 16: []}

@@ -29,6 +29,7 @@ STACK_DB_CLIPS = ["05_01", "05_03", "05_04", "05_05", "05_06", "05_07", "05_08",
                   "05_12", "05_13", "05_14", "05_15", "05_16", "05_17", "05_18", "05_19", "05_20",
                   "01_01"]
 STACK_SECONDS = 4.0
+REPLAY_LEAD_S = 3.0   # the replay gateways start playing this long after they are started
 TRACKER = "trk"
 
 
@@ -99,10 +100,14 @@ class ReplayStack:
             listen=self.port, shared_memory=False)])
         self.procs.start("tracker", "tracker", "--id", TRACKER, "--db", str(self.db),
                          "--actor-from", str(self.recording))
+        # One --start-at for both gateways: each would otherwise shift the recording to
+        # its own start-up time, and the IMU stream would lag the depth frames by the
+        # difference (tenths of a second: wrong IMU readings for every frame).
+        start_at = repr(time.time() + REPLAY_LEAD_S)
         for kind in ("depth", "imu"):
             self.procs.start(f"replay-{kind}", "gateway", kind, "--source", "replay",
                              "--recording", str(self.recording), "--loop",
-                             "--name", f"replay-{kind}")
+                             "--start-at", start_at, "--name", f"replay-{kind}")
         with self.client() as client:
             first = client.latest(timeout=HANG_BOUND_S)
         if first is None:

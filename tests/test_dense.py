@@ -377,6 +377,22 @@ def test_every_weight_zero_leaves_the_start(scene):
     np.testing.assert_array_equal(out.params, solver.limit(scene.start))
 
 
+def test_late_fusion_takes_the_inertial_hit_as_a_third_start_when_asked(scene):
+    """Before t0 the dense fusion solves X^DB (the optical hit), X^last and X_S^DB (the
+    inertial hit) and keeps the lowest energy; without ``inertial_start`` X_S^DB only
+    fills the inactive parameters."""
+    from common.tracker.fusion import fuse_dense
+    solver = DenseSolver(scene.pose, scene.rig.intr)
+    far = scene.start.copy()
+    far[6:] += 0.4
+    two = fuse_dense(far, far, scene.start, scene.image, ALL, solver)
+    assert set(two.results) == {"db", "last"}
+    three = fuse_dense(far, far, scene.start, scene.image, ALL, solver, inertial_start=True)
+    assert set(three.results) == {"db", "last", "inertial"} and three.which == "inertial"
+    assert three.energy == min(r.energy for r in three.results.values()) < two.energy
+    np.testing.assert_array_equal(three.params, three.results["inertial"].params)
+
+
 # ------------------------------------------------------------------ end to end
 
 def test_a_held_out_clip_tracks_end_to_end(recording):

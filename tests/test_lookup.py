@@ -217,6 +217,29 @@ def test_lookup_stage_learns_eps_bar_on_the_full_graph_only_then_chooses_by_eq8(
     assert odb.inertial is None and odb.kind == "optical"
 
 
+def test_before_t0_the_inertial_hit_is_found_beside_the_optical_one(adb):
+    """The inertial feature is each sensor relative to the root sensor, so the
+    camera alignment cancels from it: readings in an IMU frame turned anyhow find the
+    pose before t0.  X^DB stays the optical hit there (no Eq. 8, whose ε̄ and Δ are
+    for aligned readings), and dense, which needs no extrema after t0, reads them."""
+    from types import SimpleNamespace
+    from common.tracker.variants import variant
+    _, rot = fk(adb.skeleton, *params_to_local(adb.params))
+    i = 11
+    turned = quat.mul(random_quats(np.random.default_rng(5), 1)[0], virtual_sensors(rot)[i])
+    centroid, heading = np.array([0.1, 0.0, 2.9]), -0.3
+    tips = centroid + quat.rotate(heading_quat(heading), adb.optical[i].reshape(5, 3))
+    ext = SimpleNamespace(points=tips, eps=np.array([0.9, 0.8, 0.8, 0.7, 0.6]), step=1)
+    stage = lk.LookupStage(adb, variant("dense"))
+    assert stage.reads_extrema(aligned=False) and not stage.reads_extrema(aligned=True)
+    got = stage(ext, centroid, heading, turned, aligned=False)
+    assert got.kind == "optical" and got.chosen is got.optical and got.eps is None
+    assert got.inertial.index == got.optical.index == i and got.inertial.distance < 1e-9
+    assert stage.eps_bar.count == 0
+    after = stage(None, centroid, heading, turned, aligned=True)
+    assert after.kind == "inertial" and after.optical is None
+
+
 def test_inertial_lookup_and_delta_without_one_sensor(adb):
     """A missing sensor's reading (here: garbage in its place) is left out of the
     inertial lookup and of Eq. 7; the others still find the pose."""

@@ -27,7 +27,8 @@ class FusionResult:
     params: np.ndarray   # (42,) the final pose
     energy: float        # Eq. 3 (+ orientation term) of the chosen hypothesis; NaN when
                          # nothing was optimised
-    which: str           # "db" (from X^DB), "last" (from X^last), "inertial" (X_S^DB, none seen)
+    which: str           # "db" (from X^DB), "last" (from X^last), "inertial" (from X_S^DB:
+                         # the dense stage's third start, or unsolved when nothing is seen)
     results: dict = field(default_factory=dict)  # "db" / "last" -> SolveResult
     timings: dict = field(default_factory=dict)  # ms: "db", "last", "total"
 
@@ -67,15 +68,19 @@ def fuse(x_db, x_last, x_s_db, data: Observation, visibility: Visibility,
 
 
 def fuse_dense(x_db, x_last, x_s_db, image, active, solver, orient=None,
-               prior=None) -> FusionResult:
+               prior=None, inertial_start: bool = False) -> FusionResult:
     """Late fusion with the dense stage (variant ``dense``): the same two starts over
     the same X_act (``active``), the lower dense energy wins; ``image`` is
-    ``DenseImage.observe``'s, ``prior`` the temporal term's predicted pose."""
+    ``DenseImage.observe``'s, ``prior`` the temporal term's predicted pose.  With
+    ``inertial_start`` X_S^DB is a third start (before t0, when X^DB is the optical
+    hit)."""
     t0 = time.perf_counter()
     x_s_db = check_params(x_s_db)
     starts = {"db": check_params(x_db)}
     if x_last is not None:
         starts["last"] = check_params(x_last)
+    if inertial_start:
+        starts["inertial"] = x_s_db
     inactive = np.ones(N_PARAMS, bool)
     inactive[active] = False
     if len(active) == 0:

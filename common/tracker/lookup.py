@@ -251,26 +251,33 @@ class LookupStage:
 
     def reads_extrema(self, aligned: bool) -> bool:
         """Whether a frame's lookup searches the optical index (so needs stage 2's
-        extrema): always without an inertial hit, every frame only if the variant asks."""
+        extrema): always before t0 or without an inertial hit, every frame only if the
+        variant asks."""
         v = self.variant
         return not (aligned and v.inertial_lookup) or v.optical_lookup
 
-    def __call__(self, ext, centroid, heading: float, imu_quats=None, ok=None) -> LookupResult:
+    def __call__(self, ext, centroid, heading: float, imu_quats=None, ok=None,
+                 aligned: bool = True) -> LookupResult:
         """``ext``: the frame's geodesic extrema (None where :meth:`reads_extrema` said
-        they are not needed); ``imu_quats``: the IMU readings once t0 aligned them (None
-        before, or without IMUs); ``ok``: which of them are there (None: all; a missing
-        one is left out of both lookups and Eq. 7)."""
+        they are not needed); ``imu_quats``: the IMU readings to look up (None without
+        IMUs, and before t0 unless the variant looks up before it); ``ok``: which of
+        them are there (None: all; a missing one is left out of both lookups and Eq. 7);
+        ``aligned``: whether t0 has aligned the IMUs.  Before t0 X^DB is the optical hit
+        whenever there is one, the inertial hit only reported beside it."""
         v = self.variant
         hit_i = inertial_lookup(self.adb, imu_quats, ok) \
             if imu_quats is not None and v.inertial_lookup else None
         hit_o = None
-        if ext is not None and len(ext.points) >= _N and (hit_i is None or v.optical_lookup):
+        if ext is not None and len(ext.points) >= _N and \
+                (hit_i is None or v.optical_lookup or not aligned):
             tree = self._trees(heading) if self._trees is not None else self.adb.optical_tree
             hit_o = optical_lookup(self.adb, ext.points, centroid, heading, tree)
         if hit_i is None:
             return LookupResult(hit_o, None, "optical" if hit_o is not None else "none")
         if hit_o is None:
             return LookupResult(None, hit_i, "inertial")
+        if not aligned:
+            return LookupResult(hit_o, hit_i, "optical")
         # ε̄ learns only from frames on the full-resolution graph: a coarser grid's
         # geodesic distances are a few per cent shorter (it skips the noise's zig-zag),
         # and ε(t) compares every later frame with ε̄.

@@ -203,6 +203,7 @@ class Tracker:
         sample, imu = imu, self._readings(imu)
         aligned = imu is not None and self.orientation.calibrated
         present = None if full else imu.ok if imu is not None else None
+        looked_up = imu.quat if aligned or (full and var.inertial_before_t0) else None
         if aligned and not var.depth_after_t0:
             return self._inertial_only(imu, clock)
         # 1 segmentation
@@ -231,7 +232,7 @@ class Tracker:
             heading = math.atan2(front[0], front[2])
         clock.lap("orientation")
         # 4 database lookups and Eq. 8
-        found = self.lookup(ext, seg.centroid, heading, imu.quat if aligned else None, present)
+        found = self.lookup(ext, seg.centroid, heading, looked_up, present, aligned)
         trace = FrameTrace(seg.n, seg, ext, heading, aligned, found)
         if found.kind == "none":  # too few extrema and no IMU: nothing to look up
             return self._lost(dataclasses.replace(trace, timings_ms=clock.laps_ms()))
@@ -265,7 +266,9 @@ class Tracker:
             image = self.dense_image.observe(whole.mask, whole.points, whole.pixels, depth,
                                              scale)
             fused = fuse_dense(x_db, self.last, x_s, image, v.active, self.dense_solver, orient,
-                               self.dense_solver.predict(self.last, self.before))
+                               self.dense_solver.predict(self.last, self.before),
+                               inertial_start=not aligned and found.inertial is not None
+                               and found.kind == "optical")
             final, energy = fused.params, fused.energy
         else:
             fused = fuse(x_db, self.last, x_s, obs, v, self.solver, orient)

@@ -19,7 +19,10 @@ class Variant:
     imu: bool = True                    # reads the IMUs at all (False: depth only)
     inertial_lookup: bool = True        # the inertial lookup (X_S^DB) once t0 aligned the IMUs
     optical_lookup: bool = True         # the optical lookup every frame; False: only while
-                                        #   there is no inertial hit (before t0)
+                                        #   there is no inertial hit
+    inertial_before_t0: bool = False    # the inertial lookup before t0 too, on a full set of
+                                        #   readings: its feature (each sensor relative to the
+                                        #   root sensor) needs no camera alignment
     optical_index: str = "tips"         # "tips": the database's body tips; "rendered": what a
                                         #   camera sees of each pose (common.tracker.rendered_index)
     orientation_term: bool = False      # the IMUs' orientations join Eq. 3 (hdbi)
@@ -48,7 +51,7 @@ _ALL = (
     Variant("dense", "the dense generative stage: the model against every visible pixel, "
                      "the silhouette and the IMU axes, started from the inertial hit and "
                      "the last pose", orientation_term=True, optical_lookup=False,
-            generative="dense"),
+            inertial_before_t0=True, generative="dense"),
     Variant("hdbr", "hdb whose optical lookup searches the poses' rendered extrema",
             optical_index="rendered"),
     Variant("odb", "optical lookup only (oDB)", inertial_lookup=False),
