@@ -341,7 +341,13 @@ def test_six_fake_trackers_drive_the_tracker_through_the_gateway(tmp_path):
                 t.hello()
 
             def relay(seconds: float) -> None:
-                """Each synthetic reading sent by its sensor's fake tracker."""
+                """Each synthetic reading sent by its sensor's fake tracker; a tracker the
+                server has not answered yet says hello again first, as the firmware
+                repeats its handshake until the server replies."""
+                for t in trackers:
+                    t.pump()
+                    if not t.received:
+                        t.hello()
                 end = time.monotonic() + seconds
                 while time.monotonic() < end:
                     try:
@@ -357,7 +363,10 @@ def test_six_fake_trackers_drive_the_tracker_through_the_gateway(tmp_path):
             relay_until = time.monotonic() + HANG_BOUND_S * 2
             while not tracking() and time.monotonic() < relay_until:
                 relay(0.5)
-            assert tracking(), procs.logs_text()
+            assert tracking(), (f"{sum(map(len, sent.values()))} readings relayed, "
+                                f"{len(published)} bundles, {len(poses)} poses; gateway "
+                                f"{query_json(session, f'{main}/info/gws')}\n"
+                                f"{procs.logs_text()}")
             n0, t0 = len(poses), time.monotonic()
             relay(3.0)
             rate = (len(poses) - n0) / (time.monotonic() - t0)
