@@ -28,9 +28,12 @@ same minutes of this noisy machine):
   root), every one a client of the router on the router host, so each
   message crosses two veth links and the router.
 
+``--threads 1,2`` runs the tracker with each ``--threads`` in turns too (the
+dense stage's starts one after another, or at once).
+
 Shared memory is off in every topology (payloads travel over TCP as between
 hosts).  Run: .venv/bin/python bench/bench_latency.py [REC] [--seconds S]
-    [--warm S] [--variant V] [--topology router,peers,hosts] [--rounds N]
+    [--warm S] [--variant V] [--topology router,peers,hosts] [--rounds N] [--threads 1,2]
     [--tracker-cpus 1 --other-cpus 0]
 """
 from __future__ import annotations
@@ -56,6 +59,7 @@ import netns  # noqa: E402  (tests/ is not a package)
 from common import config  # noqa: E402
 from common.net.transport import (add_zenoh_args, config_from_args, free_port,  # noqa: E402
                                   loopback_args, query_json)
+from common.tracker.pipeline import TrackerSettings  # noqa: E402
 from common.tracker.variants import DEFAULT_VARIANT  # noqa: E402
 from common.wire import schema  # noqa: E402
 
@@ -108,7 +112,7 @@ class Layout:
         return self.net.argv(host, *pin, *argv)
 
 
-def run_once(layout: Layout, args, logs: Path) -> dict:
+def run_once(layout: Layout, args, logs: Path, threads: int) -> dict:
     """One measurement in ``layout``: the client's figures (see :func:`client_main`)."""
     procs: list[subprocess.Popen] = []
     cli = [sys.executable, "-m", "services.cli"]
@@ -125,7 +129,8 @@ def run_once(layout: Layout, args, logs: Path) -> dict:
         if layout.topology != "peers":
             start("router", [*cli, "router", *layout.zenoh("router")], other)
         start("tracker", [*cli, "tracker", "--id", "trk", "--variant", args.variant,
-                          "--actor-from", args.recording, *layout.zenoh("tracker")],
+                          "--threads", str(threads), "--actor-from", args.recording,
+                          *layout.zenoh("tracker")],
               args.tracker_cpus)
         client = start("client", [sys.executable, __file__, "client", "--seconds",
                                   str(args.seconds), "--warm", str(args.warm),
@@ -221,6 +226,8 @@ def main() -> None:
     ap.add_argument("--topology", default="router",
                     help=f"comma-separated, run in turns: {', '.join(TOPOLOGIES)}")
     ap.add_argument("--rounds", type=int, default=1)
+    ap.add_argument("--threads", default=str(TrackerSettings.threads), metavar="LIST",
+                    help="the tracker's --threads, comma-separated values run in turns")
     ap.add_argument("--tracker-cpus", metavar="LIST",
                     help="run the tracker on these CPUs (taskset -c), the rest on the others")
     ap.add_argument("--other-cpus", metavar="LIST", help="... and the other processes here")
@@ -230,20 +237,22 @@ def main() -> None:
         ap.error(f"unknown topology {', '.join(sorted(bad))} (choose from {TOPOLOGIES})")
     if "hosts" in topologies and (reason := netns.unavailable()):
         ap.error(f"topology hosts: {reason}")
+    threads = [int(n) for n in args.threads.split(",")]
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(args.rounds):
-            for topology in topologies:
+            for topology, n in ((t, n) for t in topologies for n in threads):
                 prefix = f"fplat{os.getpid()}r{k}"
+                label = topology if len(threads) == 1 else f"{topology} threads {n}"
                 if topology == "hosts":
                     netns.remove_stale()
                     with netns.Net(list(dict.fromkeys(HOST_OF.values()))) as net:
-                        result = run_once(Layout(topology, prefix, net), args, Path(tmp))
+                        result = run_once(Layout(topology, prefix, net), args, Path(tmp), n)
                 else:
-                    result = run_once(Layout(topology, prefix, None), args, Path(tmp))
-                runs.append((f"{topology} {k + 1}", result))
+                    result = run_once(Layout(topology, prefix, None), args, Path(tmp), n)
+                runs.append((f"{label} {k + 1}", result))
                 r = result["capture_to_client"]
-                print(f"{topology} round {k + 1}: {result['poses']} poses, capture -> client "
+                print(f"{label} round {k + 1}: {result['poses']} poses, capture -> client "
                       f"p50 {r['p50_ms']:.1f} p99 {r['p99_ms']:.1f} ms, tracker CPU "
                       f"{result['cpu_s']:.0f} s", flush=True)
     print(f"variant {args.variant}, {args.seconds:.0f} s windows; median / p99 ms")

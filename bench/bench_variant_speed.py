@@ -11,6 +11,8 @@ times per round (the figure least moved by the machine's load).
 Run it pinned to one core:
 ``taskset -c 0 .venv/bin/python bench/bench_variant_speed.py --variants hdbi dense``
 (default recordings: the benchmark's, ``bench/benchmark.py`` makes them).
+``--variants dense/threads=1 dense/threads=2`` compares the dense stage's
+starts solved one after another and at once.
 """
 from __future__ import annotations
 
@@ -22,16 +24,32 @@ import numpy as np
 
 from common import config
 from common.tracker.database import PoseDatabase
+from common.tracker.pipeline import TrackerSettings
 from common.tracker.variants import NAMES
 from services.eval import track_recording
 
 
+def configuration(text: str) -> tuple[str, TrackerSettings]:
+    """``VARIANT`` or ``VARIANT/threads=N``: a variant and the settings it runs with."""
+    name, _, rest = text.partition("/")
+    if name not in NAMES:
+        raise argparse.ArgumentTypeError(f"unknown variant {name!r} (choose from {NAMES})")
+    if not rest:
+        return name, TrackerSettings()
+    key, _, value = rest.partition("=")
+    if key != "threads" or not value.isdigit() or int(value) < 1:
+        raise argparse.ArgumentTypeError(f"expected VARIANT/threads=N, got {text!r}")
+    return name, TrackerSettings(threads=int(value))
+
+
 def one_round(recs, db, variants, data) -> dict:
-    """Per variant: (frames, seconds, stage ms summed over frames)."""
+    """Per configuration (``--variants``' text): (frames, seconds, stage ms summed over
+    frames)."""
     out = {v: [0, 0.0, {}] for v in variants}
     for rec in recs:
         for v in variants:
-            o = track_recording(rec, db, v, data)
+            name, settings = configuration(v)
+            o = track_recording(rec, db, name, data, settings=settings)
             n = o["frames_total"]
             acc = out[v]
             acc[0] += n
@@ -43,12 +61,19 @@ def one_round(recs, db, variants, data) -> dict:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--variants", nargs="+", default=["hdbi", "dense"], choices=NAMES)
+    ap.add_argument("--variants", nargs="+", default=["hdbi", "dense"],
+                    help="variants, each VARIANT or VARIANT/threads=N (the dense stage's "
+                         "threads; default: TrackerSettings')")
     ap.add_argument("--recordings", type=Path,
                     default=config.cache_dir() / "benchmark/recordings")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--data", help="data folder (default: $FUSEPOSE_DATA or ../shared/data)")
     args = ap.parse_args(argv)
+    for v in args.variants:
+        try:
+            configuration(v)
+        except argparse.ArgumentTypeError as exc:
+            ap.error(str(exc))
     recs = sorted(args.recordings.glob("*.rec"))
     if not recs:
         raise SystemExit(f"no recordings in {args.recordings}: run bench/benchmark.py first")
@@ -61,11 +86,11 @@ def main(argv=None) -> None:
         for v, (n, secs, stages) in res.items():
             fps[v].append(n / secs)
             per_stage = " ".join(f"{s} {ms / n:.2f}" for s, ms in stages.items())
-            print(f"round {k + 1} {v:6s} {n / secs:6.1f} frames/s  ms: {per_stage}", flush=True)
+            print(f"round {k + 1} {v:16s} {n / secs:6.1f} frames/s  ms: {per_stage}", flush=True)
     print(f"\n{len(recs)} recordings, {args.rounds} rounds, "
           f"{time.perf_counter() - started:.0f} s")
     for v, f in fps.items():
-        print(f"{v:6s} frames/s median {np.median(f):6.1f}  best {max(f):6.1f}  "
+        print(f"{v:16s} frames/s median {np.median(f):6.1f}  best {max(f):6.1f}  "
               f"rounds {' '.join(f'{x:.1f}' for x in f)}")
     base = args.variants[0]
     for v in args.variants[1:]:

@@ -1,6 +1,8 @@
-"""Where data and caches live.  Passed explicitly; nothing here is global state."""
+"""Where data and caches live, and the argparse type the services share.  Passed explicitly;
+nothing here is global state."""
 from __future__ import annotations
 
+import argparse
 import os
 from pathlib import Path
 
@@ -38,3 +40,14 @@ def resolve_bvh(name: str, data: Path) -> Path:
         if candidate.is_file():
             return candidate
     raise FileNotFoundError(f"no BVH file {name!r} (nor under {data / 'mocap'})")
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: a whole number of at least 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number of at least 1, got {text!r}")
+    return value

@@ -57,6 +57,10 @@ def add_parser(sub) -> None:
                    help="correct each forearm and lower-leg IMU's heading drift from the depth "
                         "fit (for sensors that drift tens of degrees a minute; "
                         "docs/tracker_stages.md)")
+    p.add_argument("--threads", type=config.positive_int, default=TrackerSettings.threads,
+                   metavar="N", help="threads the dense stage solves a frame's starts on at "
+                                     f"once (default: {TrackerSettings.threads}; 1: one "
+                                     "after another; the poses are the same)")
     p.add_argument("--actor", choices=ACTORS, default="recording",
                    help="the skeleton the tracker gets: recording (the meta's actor, the "
                         "default: the truth, for ablations), estimate (calibrated from the "
@@ -261,7 +265,8 @@ def main(args: argparse.Namespace) -> int:
     except DatabaseError as exc:
         print(f"fusepose eval: {exc}", file=sys.stderr)
         return 2
-    settings = TrackerSettings(drift=DriftParams() if args.drift_correction else None)
+    settings = TrackerSettings(drift=DriftParams() if args.drift_correction else None,
+                               threads=args.threads)
     results = []
     many = len(args.recordings) > 1
     for rec in map(Path, args.recordings):

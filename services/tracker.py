@@ -235,6 +235,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="correct each forearm and lower-leg IMU's heading drift from the depth "
                         "fit (for sensors that drift tens of degrees a minute; its offsets in "
                         "the info's imu_heading_offsets_deg)")
+    p.add_argument("--threads", type=config.positive_int, default=TrackerSettings.threads,
+                   metavar="N", help="threads the dense stage solves a frame's starts on at "
+                                     f"once (default: {TrackerSettings.threads}; 1: one "
+                                     "after another; the poses are the same)")
     p.add_argument("--data", help="data folder (default: $FUSEPOSE_DATA or ../shared/data)")
     add_zenoh_args(p)
     return p
@@ -259,7 +263,8 @@ def _setup(args: argparse.Namespace):
     actor, actor_source = load_actor(args, data)
     steps = SetupSteps()
     db = steps.run("database", "pose database", lambda: load_database(args.db, data))
-    tracker_settings = TrackerSettings(drift=DriftParams() if args.drift_correction else None)
+    tracker_settings = TrackerSettings(drift=DriftParams() if args.drift_correction else None,
+                                       threads=args.threads)
     calibrating = None
     try:
         if actor is None:
@@ -275,7 +280,8 @@ def _setup(args: argparse.Namespace):
     except TrackerBuildError as exc:
         raise TrackerSetupError(str(exc)) from None
     spec = {"actor": None if actor is None else actor.to_meta(), "db": args.db,
-            "variant": args.variant, "data": str(data), "drift": bool(args.drift_correction)}
+            "variant": args.variant, "data": str(data), "drift": bool(args.drift_correction),
+            "threads": args.threads}
     stamp = compiled_stamp(config.cache_dir(), f"{args.variant} {actor is None}")
     if steps.run("compile", "compiling the kernels in a child process (first start)",
                  lambda: compile_first(stamp, compile_child, spec)):
@@ -291,7 +297,7 @@ def _setup(args: argparse.Namespace):
                "actor_skeleton": make.actor.to_meta(), "database": len(db),
                "depth_timeout_s": settings.depth_timeout_s, "imu_only_hz": settings.imu_only_hz,
                "trust_clocks": settings.trust_clocks,
-               "drift_correction": bool(args.drift_correction),
+               "drift_correction": bool(args.drift_correction), "threads": args.threads,
                "setup_s": steps.seconds, "warm_up": warm.to_info()}
     return name, keys, zconfig, live, summary
 
@@ -301,7 +307,8 @@ def compile_child(spec: dict) -> None:
     and warmed up, which fills numba's on-disk cache."""
     data = Path(spec["data"])
     db = load_database(spec["db"], data)
-    settings = TrackerSettings(drift=DriftParams() if spec["drift"] else None)
+    settings = TrackerSettings(drift=DriftParams() if spec["drift"] else None,
+                               threads=spec["threads"])
     if spec["actor"] is None:
         calibrating = calibrating_factory(db, spec["variant"], data, settings)
         warm_up(calibrating.factory, data, calibrating=calibrating)

@@ -393,6 +393,24 @@ def test_late_fusion_takes_the_inertial_hit_as_a_third_start_when_asked(scene):
     np.testing.assert_array_equal(three.params, three.results["inertial"].params)
 
 
+def test_threaded_solves_equal_the_sequential_ones(scene):
+    """Starts solved at once on threads (each with its own buffers and normal cache)
+    give the poses and energies of solving them one after another, bit for bit."""
+    from common.tracker.dense import ThreadedSolver
+    rng = np.random.default_rng(8)
+    starts = [scene.start + np.r_[np.zeros(6), rng.normal(0, 0.05, N_PARAMS - 6)]
+              for _ in range(3)]
+    alone = DenseSolver(scene.pose, scene.rig.intr).solve_each(starts, scene.image, ALL)
+    threaded = ThreadedSolver(DenseSolver(scene.pose, scene.rig.intr), 2)
+    for _ in range(2):   # the second round reads the normals the first one cached
+        together = threaded.solve_each(starts, scene.image, ALL)
+        for a, b in zip(alone, together):
+            np.testing.assert_array_equal(a.params, b.params)
+            assert a.energy == b.energy and a.terms == b.terms
+    with pytest.raises(EnergyError, match="2 threads"):
+        ThreadedSolver(DenseSolver(scene.pose, scene.rig.intr), 1)
+
+
 # ------------------------------------------------------------------ end to end
 
 def test_a_held_out_clip_tracks_end_to_end(recording):

@@ -750,7 +750,7 @@ def damped_step(h, b, active, damping, step):
     return True
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)   # another thread may solve another start meanwhile
 def solve(rig, surface, image, orient, prior, has_prior, lo, hi, wrap, terms, x, active,
           n_iter, damping0, tol, work, history):
     """Levenberg–Marquardt from x f8[P] (in/out) over the DOFs ``active`` int32[A].

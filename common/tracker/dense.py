@@ -27,8 +27,10 @@ over the active parameters with exact Jacobians (``common.kernels.dense``).
 """
 from __future__ import annotations
 
+import copy
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import astuple, dataclass, field
 
 import numpy as np
@@ -255,6 +257,7 @@ class DenseSolver:
             raise EnergyError(f"need a PoseModel, got {type(model).__name__}")
         _check(params)
         self.model = model
+        self.intr = intr
         self.params = params
         self.surface = surface_of(model, params.subset_cell)
         self.terms = kernel.Terms(*(float(v) for v in astuple(params.weights)),
@@ -303,6 +306,57 @@ class DenseSolver:
         return DenseResult(x, float(energy), float(self._history[0]),
                            dict(zip(TERM_NAMES, self.work.terms.tolist())),
                            self._history[:n_iter + 1].copy(), (time.perf_counter() - t0) * 1e3)
+
+
+    def solve_each(self, starts, image: kernel.Image, active, orient: Orient | None = None,
+                   prior: np.ndarray | None = None) -> list[DenseResult]:
+        """:meth:`solve` from each of ``starts``, one after another."""
+        return [self.solve(x0, image, active, orient, prior) for x0 in starts]
+
+    def twin(self) -> "DenseSolver":
+        """A solver of the same model and settings with buffers of its own, so another
+        start can be solved at the same time."""
+        other = copy.copy(self)
+        other.work = new_work(self.model, self.surface, self.intr, self.params)
+        other._history = np.empty(self.params.n_iter + 1)
+        return other
+
+
+class ThreadedSolver:
+    """A frame's starts solved at once, up to ``threads`` at a time: the kernel runs
+    without the GIL, each thread with a twin of ``solver`` (buffers of its own) and
+    a view of the image with its own cache of the normals the solve reads (the one
+    shared array the kernel writes).  The results equal :meth:`DenseSolver.solve_each`'s
+    bit for bit: every solve reads the same inputs, whatever thread runs it."""
+
+    def __init__(self, solver: DenseSolver, threads: int):
+        if not (isinstance(threads, int) and threads >= 2):
+            raise EnergyError(f"a threaded solver needs 2 threads or more, got {threads!r}")
+        self.solver = solver
+        self._twins = [solver] + [solver.twin() for _ in range(threads - 1)]
+        h, w = solver.intr.height, solver.intr.width
+        self._caches = [(np.zeros((h, w, 3)), np.zeros((h, w), np.int64))
+                        for _ in range(threads - 1)]
+        self._pool = ThreadPoolExecutor(threads - 1, thread_name_prefix="dense-solve")
+
+    def solve_each(self, starts, image: kernel.Image, active, orient: Orient | None = None,
+                   prior: np.ndarray | None = None) -> list[DenseResult]:
+        starts = list(starts)
+        if len(starts) < 2:
+            return self.solver.solve_each(starts, image, active, orient, prior)
+        views = [image] + [image._replace(normals=n, normal_seen=seen)
+                           for n, seen in self._caches]
+        n = min(len(self._twins), len(starts))
+
+        def share(k: int) -> list[tuple[int, DenseResult]]:
+            return [(i, self._twins[k].solve(starts[i], views[k], active, orient, prior))
+                    for i in range(k, len(starts), n)]
+
+        others = [self._pool.submit(share, k) for k in range(1, n)]
+        done = share(0)
+        for job in others:
+            done += job.result()
+        return [result for _, result in sorted(done, key=lambda pair: pair[0])]
 
 
 def _check(p: DenseParams) -> None:

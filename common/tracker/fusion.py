@@ -71,7 +71,8 @@ def fuse_dense(x_db, x_last, x_s_db, image, active, solver, orient=None,
                prior=None, inertial_start: bool = False) -> FusionResult:
     """Late fusion with the dense stage (variant ``dense``): the same two starts over
     the same X_act (``active``), the lower dense energy wins; ``image`` is
-    ``DenseImage.observe``'s, ``prior`` the temporal term's predicted pose.  With
+    ``DenseImage.observe``'s, ``prior`` the temporal term's predicted pose; ``solver`` a
+    ``DenseSolver``, or a ``ThreadedSolver`` that solves the starts at once.  With
     ``inertial_start`` X_S^DB is a third start (before t0, when X^DB is the optical
     hit)."""
     t0 = time.perf_counter()
@@ -86,11 +87,10 @@ def fuse_dense(x_db, x_last, x_s_db, image, active, solver, orient=None,
     if len(active) == 0:
         return FusionResult(x_s_db.copy(), float("nan"), "inertial",
                             timings={"total": (time.perf_counter() - t0) * 1e3})
-    results, timings = {}, {}
-    for name, start in starts.items():
-        results[name] = solver.solve(np.where(inactive, x_s_db, start), image, active, orient,
-                                     prior)
-        timings[name] = results[name].ms
+    solved = solver.solve_each([np.where(inactive, x_s_db, x) for x in starts.values()],
+                               image, active, orient, prior)
+    results = dict(zip(starts, solved))
+    timings = {name: r.ms for name, r in results.items()}
     which = min(results, key=lambda k: (results[k].energy, k != "db"))
     params = np.where(inactive, x_s_db, results[which].params)
     timings["total"] = (time.perf_counter() - t0) * 1e3

@@ -33,7 +33,7 @@ from common.sensors import IMU_BONE_INDEX, IMU_NAMES, MOUNTS
 from common.skeleton import N_PARAMS
 from common.tracker import lookup
 from common.tracker.database import ActorDatabase
-from common.tracker.dense import DenseImage, DenseParams, DenseSolver
+from common.tracker.dense import DenseImage, DenseParams, DenseSolver, ThreadedSolver
 from common.tracker.drift import SENSOR_PARTS, DriftParams, HeadingCorrection
 from common.tracker.energy import Observation, observe, orientation_targets
 from common.tracker.features import SENSOR_ROWS, heading_of, heading_quat
@@ -73,6 +73,9 @@ class TrackerSettings:
     orient_whole: tuple[str, ...] = ("lleg", "rleg", "head")
     solver: SolverParams = field(default_factory=SolverParams)
     dense: DenseParams = field(default_factory=DenseParams)   # the dense variant's stage 6
+    # The dense stage's starts solved at once on this many threads (the kernel releases
+    # the GIL; 1: one after another).  The poses are the same either way.
+    threads: int = 2
     # IMU heading drift corrected from the depth fit after t0 (None: off, the default;
     # common.tracker.drift says when it pays).
     drift: DriftParams | None = None
@@ -137,6 +140,8 @@ class Tracker:
         self.solver = Solver(self.model, settings.solver)
         if self.variant.generative == "dense":
             self.dense_solver = DenseSolver(self.model, intr, settings.dense)
+            self.dense_starts = ThreadedSolver(self.dense_solver, settings.threads) \
+                if settings.threads > 1 else self.dense_solver
             self.dense_image = DenseImage(intr, settings.dense)
         self.segmenter = Segmenter(intr)
         self.orientation = RootOrientation()
@@ -265,7 +270,7 @@ class Tracker:
             whole = self.segmenter.with_attached(seg)
             image = self.dense_image.observe(whole.mask, whole.points, whole.pixels, depth,
                                              scale)
-            fused = fuse_dense(x_db, self.last, x_s, image, v.active, self.dense_solver, orient,
+            fused = fuse_dense(x_db, self.last, x_s, image, v.active, self.dense_starts, orient,
                                self.dense_solver.predict(self.last, self.before),
                                inertial_start=not aligned and found.inertial is not None
                                and found.kind == "optical")
