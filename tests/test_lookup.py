@@ -240,6 +240,18 @@ def test_before_t0_the_inertial_hit_is_found_beside_the_optical_one(adb):
     assert after.kind == "inertial" and after.optical is None
 
 
+def test_a_variant_refuses_lookups_it_cannot_use():
+    from common.tracker.variants import Variant
+    with pytest.raises(ValueError, match="dense stage"):
+        Variant("x", "sparse, inertial before t0", inertial_before_t0=True)
+    with pytest.raises(ValueError, match="dense stage"):
+        Variant("x", "no inertial lookup", inertial_lookup=False, inertial_before_t0=True,
+                generative="dense")
+    with pytest.raises(ValueError, match="without IMUs"):
+        Variant("x", "no IMUs", imu=False)
+    assert Variant("x", "fine", inertial_before_t0=True, generative="dense").inertial_before_t0
+
+
 def test_inertial_lookup_and_delta_without_one_sensor(adb):
     """A missing sensor's reading (here: garbage in its place) is left out of the
     inertial lookup and of Eq. 7; the others still find the pose."""

@@ -307,7 +307,6 @@ class DenseSolver:
                            dict(zip(TERM_NAMES, self.work.terms.tolist())),
                            self._history[:n_iter + 1].copy(), (time.perf_counter() - t0) * 1e3)
 
-
     def solve_each(self, starts, image: kernel.Image, active, orient: Orient | None = None,
                    prior: np.ndarray | None = None) -> list[DenseResult]:
         """:meth:`solve` from each of ``starts``, one after another."""

@@ -29,7 +29,7 @@ class FusionResult:
                          # nothing was optimised
     which: str           # "db" (from X^DB), "last" (from X^last), "inertial" (from X_S^DB:
                          # the dense stage's third start, or unsolved when nothing is seen)
-    results: dict = field(default_factory=dict)  # "db" / "last" -> SolveResult
+    results: dict = field(default_factory=dict)  # "db" / "last" (/ "inertial") -> its solve
     timings: dict = field(default_factory=dict)  # ms: "db", "last", "total"
 
 

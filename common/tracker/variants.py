@@ -42,6 +42,9 @@ class Variant:
                              or not self.depth_after_t0):
             raise ValueError(f"variant {self.name}: without IMUs there is no inertial lookup, "
                              "orientation term or IMU-only tracking")
+        if self.inertial_before_t0 and not (self.inertial_lookup and self.generative == "dense"):
+            raise ValueError(f"variant {self.name}: the inertial hit before t0 is a start of the "
+                             "dense stage's fusion, with the inertial lookup")
 
 
 _ALL = (
