@@ -215,6 +215,8 @@ def test_calibration_recovers_the_limbs_and_the_girth(shaped, estimated):
 def test_live_tracker_calibrates_on_a_thread_and_switches(small_db, shaped):
     data = config.data_dir()
     cal = calibrating_factory(small_db, "hdbi", data, background=True)
+    # The template's trackers do not know the mounts yet (no inertial start before t0).
+    assert not cal.factory.settings.mounts_known
     live = LiveTracker("trk", cal.factory, calibrating=cal)
     assert live.info()["state"] == "calibrating"
     messages = list(read_messages(shaped["heavy"]))
@@ -239,6 +241,7 @@ def test_live_tracker_calibrates_on_a_thread_and_switches(small_db, shaped):
     assert set(estimate["mount_deg"]) == set(IMU_NAMES)
     np.testing.assert_allclose(live.session.tracker.mounts.mounts, estimate["mounts"],
                                atol=1e-6)
+    assert live.session.tracker.settings.mounts_known
     assert info["girth"] == pytest.approx(estimate["girth"], abs=1e-4)
     live.recalibrate()   # the calibrate queryable: collecting again, the estimate tracking
     assert live.info()["state"] == "calibrating" and cal.state == "collecting"

@@ -8,7 +8,7 @@ it then builds trackers for.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -87,7 +87,8 @@ def calibrating_factory(db: PoseDatabase, variant: str | Variant, data: Path,
     """The actor calibration's cycle for trackers of ``variant``: the template's
     trackers first, then those of the estimate (``Calibrating.factory``)."""
     template = template_actor(data)
-    first = tracker_factory(template, db, variant, data, settings)
+    first = tracker_factory(template, db, variant, data,
+                            replace(settings, mounts_known=False))
     body = first.fitted.model
 
     def rebuild(result: CalibrationResult) -> TrackerFactory:

@@ -76,6 +76,11 @@ class TrackerSettings:
     # The dense stage's starts solved at once on this many threads (the kernel releases
     # the GIL; 1: one after another).  The poses are the same either way.
     threads: int = 2
+    # Whether the IMUs sit on known mounts (the nominal ones, or an estimate's).  A
+    # calibration's template tracker does not know them yet, and before t0 nothing
+    # (no orientation term) weighs against the wrong inertial hit of a sensor strapped
+    # on at an unknown angle, so it makes no inertial start before t0.
+    mounts_known: bool = True
     # IMU heading drift corrected from the depth fit after t0 (None: off, the default;
     # common.tracker.drift says when it pays).
     drift: DriftParams | None = None
@@ -208,7 +213,8 @@ class Tracker:
         sample, imu = imu, self._readings(imu)
         aligned = imu is not None and self.orientation.calibrated
         present = None if full else imu.ok if imu is not None else None
-        looked_up = imu.quat if aligned or (full and var.inertial_before_t0) else None
+        looked_up = imu.quat if aligned or (full and var.inertial_before_t0 and (
+            self.settings.mounts_known or self.mounts is not None)) else None
         if aligned and not var.depth_after_t0:
             return self._inertial_only(imu, clock)
         # 1 segmentation
