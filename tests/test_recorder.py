@@ -132,7 +132,12 @@ def test_a_killed_recorder_keeps_what_it_had_written(recorded):
     assert len(records) >= recorded.before_kill["records"]
     assert reader.meta["recorder"] == "rec-killed" and "actor" in reader.meta
     full = list(read_messages(recorded.full))
-    t0, t1 = full[0][1], records[-1][1]
+    # Both ran from when the full recorder had every key's first sample (it subscribes
+    # to its keys one after another) to the killed one's last record.
+    firsts: dict = {}
+    for key, t, _ in full:
+        firsts.setdefault(key, t)
+    t0, t1 = max(firsts.values()), records[-1][1]
     theirs = {(k, m.seq) for k, t, m in full}
     both = {(k, m.seq) for k, t, m in read_messages(recorded.killed) if t0 <= t <= t1}
     # While both ran, the full recording has every sample the killed one has, but those

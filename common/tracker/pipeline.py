@@ -74,8 +74,10 @@ class TrackerSettings:
     solver: SolverParams = field(default_factory=SolverParams)
     dense: DenseParams = field(default_factory=DenseParams)   # the dense variant's stage 6
     # The dense stage's starts solved at once on this many threads (the kernel releases
-    # the GIL; 1: one after another).  The poses are the same either way.
-    threads: int = 2
+    # the GIL; 1: one after another).  The poses are the same either way; a second
+    # thread costs 7-10 % CPU and competes with the background calibration, so it is for
+    # hosts with cores to spare (docs/tracker_stages.md, "Threads").
+    threads: int = 1
     # Whether the IMUs sit on known mounts (the nominal ones, or an estimate's).  A
     # calibration's template tracker does not know them yet, and before t0 nothing
     # (no orientation term) weighs against the wrong inertial hit of a sensor strapped
