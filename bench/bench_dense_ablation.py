@@ -1,8 +1,10 @@
 """What each term of the dense energy buys: the benchmark's recordings tracked with
-variant ``dense`` as configured, then with one term's weight set to 0 at a time.
+variant ``dense`` as configured, then with one term's weight set to 0 at a time,
+and without the arm starts of late fusion (``DenseParams.arm_starts``).
 
 Run: .venv/bin/python bench/bench_dense_ablation.py [--recordings DIR] [--db FILE]
-                                                   [--terms model hidden ...] [--jobs N]
+                                                   [--terms model hidden arm_starts ...]
+                                                   [--jobs N]
 
 ``--recordings`` defaults to the benchmark's (``bench/benchmark.py`` writes them),
 ``--db`` to the cached default database.  Prints a markdown table of the mean
@@ -23,15 +25,15 @@ from common.tracker.dense import DenseParams, DenseWeights
 TERMS = ("model", "silhouette", "data", "hidden", "orient", "temporal")
 
 
-def track_all(recordings: list[str], db_path: str | None, data: str, weights: DenseWeights
+def track_all(recordings: list[str], db_path: str | None, data: str, params: DenseParams
               ) -> dict[str, float]:
-    """Mean joint error (mm) per recording with these dense weights."""
+    """Mean joint error (mm) per recording with these dense settings."""
     from common.tracker.database import PoseDatabase
     from common.tracker.pipeline import TrackerSettings
     from services.eval import track_recording
 
     db = PoseDatabase.load(Path(db_path)) if db_path else PoseDatabase.load_or_build(data=data)
-    settings = TrackerSettings(dense=DenseParams(weights=weights))
+    settings = TrackerSettings(dense=params)
     return {Path(r).stem: track_recording(Path(r), db, "dense", Path(data),
                                           settings=settings)["mean_mm"] for r in recordings}
 
@@ -41,15 +43,19 @@ def main() -> None:
     ap.add_argument("--recordings", default=str(config.cache_dir() / "benchmark" / "recordings"))
     ap.add_argument("--db", help="pose database (default: the cached default database)")
     ap.add_argument("--data")
-    ap.add_argument("--terms", nargs="+", default=list(TERMS), choices=TERMS)
+    ap.add_argument("--terms", nargs="+", default=[*TERMS, "arm_starts"],
+                    choices=[*TERMS, "arm_starts"])
     ap.add_argument("--jobs", type=int, default=1)
     args = ap.parse_args()
     recs = sorted(str(p) for p in Path(args.recordings).glob("*.rec"))
     if not recs:
         raise SystemExit(f"no recordings (*.rec) in {args.recordings}: run bench/benchmark.py")
     data = str(config.data_dir(args.data))
-    settings = {"dense": DenseWeights()}
-    settings |= {f"no {t}": dataclasses.replace(DenseWeights(), **{t: 0.0}) for t in args.terms}
+    settings = {"dense": DenseParams()}
+    settings |= {f"no {t}": DenseParams(weights=dataclasses.replace(DenseWeights(), **{t: 0.0}))
+                 for t in args.terms if t in TERMS}
+    if "arm_starts" in args.terms:
+        settings["no arm starts"] = DenseParams(arm_starts=False)
     with ProcessPoolExecutor(max(1, args.jobs)) as pool:
         futures = {name: pool.submit(track_all, recs, args.db, data, w)
                    for name, w in settings.items()}

@@ -12,11 +12,14 @@ Run it pinned to one core:
 ``taskset -c 0 .venv/bin/python bench/bench_variant_speed.py --variants hdbi dense``
 (default recordings: the benchmark's, ``bench/benchmark.py`` makes them).
 ``--variants dense/threads=1 dense/threads=2`` compares the dense stage's
-starts solved one after another and at once.
+starts solved one after another and at once, ``dense dense/arm_starts=0`` the
+stage with and without its arm starts (``DenseParams.arm_starts``); settings
+join with commas (``dense/threads=2,arm_starts=0``).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
@@ -24,22 +27,29 @@ import numpy as np
 
 from common import config
 from common.tracker.database import PoseDatabase
+from common.tracker.dense import DenseParams
 from common.tracker.pipeline import TrackerSettings
 from common.tracker.variants import NAMES
 from services.eval import track_recording
 
 
 def configuration(text: str) -> tuple[str, TrackerSettings]:
-    """``VARIANT`` or ``VARIANT/threads=N``: a variant and the settings it runs with."""
+    """``VARIANT`` or ``VARIANT/KEY=VALUE,...`` (keys ``threads``, a count, and
+    ``arm_starts``, 0 or 1): a variant and the settings it runs with."""
     name, _, rest = text.partition("/")
     if name not in NAMES:
         raise argparse.ArgumentTypeError(f"unknown variant {name!r} (choose from {NAMES})")
-    if not rest:
-        return name, TrackerSettings()
-    key, _, value = rest.partition("=")
-    if key != "threads" or not value.isdigit() or int(value) < 1:
-        raise argparse.ArgumentTypeError(f"expected VARIANT/threads=N, got {text!r}")
-    return name, TrackerSettings(threads=int(value))
+    threads, dense = TrackerSettings.threads, DenseParams()
+    for item in filter(None, rest.split(",")):
+        key, _, value = item.partition("=")
+        if key == "threads" and value.isdigit() and int(value) >= 1:
+            threads = int(value)
+        elif key == "arm_starts" and value in ("0", "1"):
+            dense = dataclasses.replace(dense, arm_starts=value == "1")
+        else:
+            raise argparse.ArgumentTypeError(
+                f"expected VARIANT/threads=N or VARIANT/arm_starts=0|1, got {text!r}")
+    return name, TrackerSettings(threads=threads, dense=dense)
 
 
 def one_round(recs, db, variants, data) -> dict:
@@ -62,8 +72,8 @@ def one_round(recs, db, variants, data) -> dict:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--variants", nargs="+", default=["hdbi", "dense"],
-                    help="variants, each VARIANT or VARIANT/threads=N (the dense stage's "
-                         "threads; default: TrackerSettings')")
+                    help="variants, each VARIANT or VARIANT/KEY=VALUE,... with threads=N (the "
+                         "dense stage's threads) or arm_starts=0|1")
     ap.add_argument("--recordings", type=Path,
                     default=config.cache_dir() / "benchmark/recordings")
     ap.add_argument("--rounds", type=int, default=3)

@@ -16,7 +16,7 @@ from common.kernels.depth_image import depth_normal, feature_transform
 from common.render import new_result, render_into
 from common.sensors import IMU_NAMES, virtual_sensors
 from common.body import BodyModel
-from common.skeleton import EVAL_INDEX, JOINTS, N_PARAMS, Skeleton
+from common.skeleton import DOF_NAMES, EVAL_INDEX, JOINTS, N_PARAMS, Skeleton
 from common.tracker.database import PoseDatabase
 from common.tracker.dense import (TERM_NAMES, DenseImage, DenseParams, DenseSolver,
                                   DenseWeights)
@@ -393,6 +393,53 @@ def test_late_fusion_takes_the_inertial_hit_as_a_third_start_when_asked(scene):
     np.testing.assert_array_equal(three.params, three.results["inertial"].params)
 
 
+def _arm_columns(side):
+    from common.tracker.fusion import ARMS
+    return next(cols for name, cols, _ in ARMS if name == f"last+{side}")
+
+
+def test_an_arm_start_is_the_last_pose_with_one_arm_of_the_database_pose(scene):
+    """Per arm whose elbow or hand the swap moves past the gate, X^last with that
+    arm's parameters (upper arm down) from X^DB; nearer swaps are left out."""
+    from common.tracker.fusion import arm_starts
+    joints = lambda x: scene.pose.joints(x)[0]
+    larm, rarm = _arm_columns("larm"), _arm_columns("rarm")
+    assert {DOF_NAMES[c].split(".")[0] for c in larm} == {"LeftArm", "LeftForeArm"}
+    db = scene.truth.copy()
+    db[larm] += 0.8                      # the left arm far off, the right one a little
+    db[rarm] += 0.02
+    out = arm_starts(scene.truth, db, joints, 0.15)
+    assert list(out) == ["last+larm"]
+    expected = scene.truth.copy()
+    expected[larm] = db[larm]
+    np.testing.assert_array_equal(out["last+larm"], expected)
+    assert list(arm_starts(scene.truth, db, joints, 0.0)) == ["last+larm", "last+rarm"]
+    assert arm_starts(scene.truth, scene.truth, joints, 0.0) == {}
+
+
+def test_late_fusion_takes_an_arm_of_the_database_pose(scene):
+    """X^last with its left arm far off, X^DB with that arm right and the body off:
+    neither whole start fits, the arm start does, and late fusion keeps it."""
+    from common.tracker.fusion import arm_starts, fuse_dense
+    solver = DenseSolver(scene.pose, scene.rig.intr)
+    larm = _arm_columns("larm")
+    last = scene.truth.copy()
+    last[larm] += 1.0
+    db = scene.truth.copy()
+    body = np.setdiff1d(np.arange(6, N_PARAMS), larm)
+    db[body] += np.random.default_rng(3).normal(0, 0.3, len(body))
+    arms = arm_starts(last, db, lambda x: scene.pose.joints(x)[0], 0.15)
+    assert "last+larm" in arms
+    plain = fuse_dense(db, last, db, scene.image, ALL, solver)
+    fused = fuse_dense(db, last, db, scene.image, ALL, solver, extra=arms)
+    assert fused.which == "last+larm" and fused.energy < plain.energy
+
+    def error(x):
+        return np.linalg.norm(scene.pose.joints(x)[0][EVAL_INDEX]
+                              - scene.pose.joints(scene.truth)[0][EVAL_INDEX], axis=1).mean()
+    assert error(fused.params) < 0.5 * error(plain.params)
+
+
 def test_threaded_solves_equal_the_sequential_ones(scene):
     """Starts solved at once on threads (each with its own buffers and normal cache)
     give the poses and energies of solving them one after another, bit for bit."""
@@ -436,4 +483,6 @@ def test_dense_settings_are_checked(scene):
                     DenseParams(weights=DenseWeights(sigma_model=0.0)))
     with pytest.raises(EnergyError, match="n_iter"):
         DenseSolver(scene.pose, scene.rig.intr, DenseParams(n_iter=-1))
+    with pytest.raises(EnergyError, match="arm_gate"):
+        DenseSolver(scene.pose, scene.rig.intr, DenseParams(arm_gate=-0.1))
     assert TrackerSettings().dense == DenseParams()

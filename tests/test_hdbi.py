@@ -15,10 +15,10 @@ from mocap_scene import posed_truth
 from common.kernels import energy as kernel
 from common.sensors import BONE_AXIS, IMU_NAMES, virtual_sensors
 from common.sim.synthesis import synthesize
-from common.skeleton import DOF_NAMES, DOF_TRANSLATION, N_PARAMS, Skeleton
+from common.skeleton import DOF_NAMES, DOF_TRANSLATION, JOINTS, N_PARAMS, Skeleton
 from common.tracker.database import PoseDatabase
-from common.tracker.energy import (EnergyError, PoseModel, correspond, energy, energy_fixed,
-                                   observe, orientation_targets)
+from common.tracker.energy import (EnergyError, PoseModel, bone_axes, correspond, energy,
+                                   energy_fixed, observe, orientation_targets)
 from common.tracker.factory import tracker_factory
 from common.tracker.optimize import Solver
 from common.tracker.pipeline import Tracker, TrackerSettings
@@ -169,6 +169,37 @@ def test_whole_orientation_holds_the_twist_about_the_bone(scene):
         pytest.approx(0.3 * (2 - 2 * math.cos(math.radians(40))), rel=1e-9)
 
 
+def test_a_direction_is_the_bone_s_so_its_roll_is_not_seen(scene):
+    """Regression (d2_boxing): a forearm rolled about its own bone points the same
+    way.  CMU's hand offsets lie off the sensors' X axis, so the axis compared
+    must be the actor's bone (``bone_axes``): along the nominal sensor axis the
+    roll of 180° the model's hinge needs on the other branch of the upper arm
+    looked 2β off, β the offset's angle to the axis."""
+    x = scene.truth
+    offsets = scene.pose.fitted.actor.offsets
+    axes = bone_axes(offsets)
+    larm, head = IMU_NAMES.index("larm"), IMU_NAMES.index("head")
+    hand = offsets[JOINTS.index("LeftHand")]
+    np.testing.assert_allclose(axes[larm], hand / np.linalg.norm(hand), atol=1e-12)
+    np.testing.assert_allclose(axes[head], BONE_AXIS[head], atol=1e-12)  # no child: nominal
+    beta = math.acos(axes[larm] @ BONE_AXIS[larm])
+    assert beta > math.radians(5)
+    q = measured(scene.pose, x)
+    bone = quat.rotate(q[larm], axes[larm])
+    rolled = q.copy()
+    rolled[larm] = quat.mul(quat.from_axis_angle(bone, math.pi), q[larm])
+    obs = observe(np.zeros((1, 3)), np.zeros((0, 3)))
+    w = weights(0.3, ("larm",))
+
+    def term(readings, along):
+        return energy(scene.pose, x, np.zeros(0, np.int32), obs,
+                      orient=orientation_targets(readings, w, None, along)).d_orient
+
+    assert term(q, axes) == pytest.approx(0.0, abs=1e-12)
+    assert term(rolled, axes) == pytest.approx(0.0, abs=1e-12)
+    assert term(rolled, None) == pytest.approx(0.3 * (2 - 2 * math.cos(2 * beta)), rel=1e-9)
+
+
 def test_bad_targets_raise():
     with pytest.raises(EnergyError, match="sensor orientations"):
         orientation_targets(np.zeros((5, 4)), weights(1.0))
@@ -176,6 +207,10 @@ def test_bad_targets_raise():
         orientation_targets(random_readings(1), -weights(1.0))
     with pytest.raises(EnergyError, match="whole"):
         orientation_targets(random_readings(1), weights(1.0), [True, False])
+    with pytest.raises(EnergyError, match="bone axes"):
+        orientation_targets(random_readings(1), weights(1.0), None, np.ones((6, 2)))
+    with pytest.raises(EnergyError, match="offsets"):
+        bone_axes(np.ones((3, 3)))
     with pytest.raises(ValueError, match="orientation sensors"):
         Tracker(None, None, None, "hdbi",
                 TrackerSettings(orient_sensors=("elbow",)))

@@ -103,6 +103,10 @@ class DenseParams:
     silhouette_margin: int = 40   # px around the person where nearest person pixels are
                                   #   known; farther model points use the box's border
     velocity_decay: float = 0.5   # the predicted pose: last + this × (last - the one before)
+    arm_starts: bool = True       # after t0, also X^last with either arm of X^DB (fusion.arm_starts)
+    arm_gate: float = 0.15        # m: an arm start moving elbow and hand
+                                  #   less than this from X^last's is left out (the data
+                                  #   term's gate: it meets X^last's associations)
     weights: DenseWeights = field(default_factory=DenseWeights)
 
 
@@ -368,6 +372,8 @@ def _check(p: DenseParams) -> None:
             if not (math.isfinite(getattr(p, n)) and getattr(p, n) > 0)]
     if not 0.0 <= p.velocity_decay <= 1.0:
         bad.append("velocity_decay in [0, 1]")
+    if not (math.isfinite(p.arm_gate) and p.arm_gate >= 0):
+        bad.append("arm_gate")
     w = p.weights
     sigmas = ("sigma_model", "gate_model", "sigma_sil", "sigma_data", "gate_data",
               "sigma_hidden", "gate_hidden",

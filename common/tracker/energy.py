@@ -183,15 +183,39 @@ NO_ORIENTATION = kernel.Orient(np.zeros(0, np.int32), np.zeros((0, 3)), np.zeros
                                np.zeros(0))
 
 
-def orientation_targets(sensors_cam, weights, whole=None) -> kernel.Orient:
+def bone_axes(offsets: np.ndarray) -> np.ndarray:
+    """(6, 3) each IMU bone's own direction in its frame, for a skeleton's ``offsets``
+    (J, 3): towards its only child (the hand of a forearm, the foot of a shin), or
+    the nominal sensor's bone axis where the bone has none (Hips, Head).
+
+    The sensor axes at rest need not lie along a real skeleton's bones (CMU's
+    forearms point 8-18° off the X axis), and a direction compared along a sensor
+    axis off the bone also compares the bone's twist about itself: a forearm the
+    model twists the other way from the person's (its elbow bent on the other
+    branch of the upper arm's roll) looked twice that angle off.
+    """
+    off = np.asarray(offsets, dtype=np.float64)
+    if off.shape != (len(PARENTS), 3) or not np.isfinite(off).all():
+        raise EnergyError(f"skeleton offsets must be finite ({len(PARENTS)}, 3), got {off.shape}")
+    axes = _BONE_LOCAL.copy()
+    for b, j in enumerate(IMU_BONE_INDEX):
+        kids = np.flatnonzero(PARENTS == j)
+        if kids.size == 1 and np.linalg.norm(off[kids[0]]) > 1e-9:
+            axes[b] = off[kids[0]] / np.linalg.norm(off[kids[0]])
+    return axes
+
+
+def orientation_targets(sensors_cam, weights, whole=None, axes=None) -> kernel.Orient:
     """The orientation term for IMU readings already in camera space.
 
     ``sensors_cam`` (6, 4): the virtual-sensor orientations q_b the IMUs
     measured (``RootOrientation.sensors_in_camera``), in ``IMU_NAMES`` order;
     ``weights`` (6,): λ·w_b per sensor, 0 leaves a sensor out.  The target of
-    sensor b is its bone axis rotated by q_b, the bone's measured direction;
-    where ``whole`` (6,) bool is set, also a sensor axis across the bone, so
-    the term holds that bone's whole orientation, its twist too.
+    sensor b is its bone's axis a_b (``axes`` (6, 3) in the bone's frame, from
+    :func:`bone_axes`; the nominal sensor axes M_b·d_b when left out) as q_b
+    reads it, q_b ∘ M_b⁻¹ [a_b]: the bone's measured direction; where ``whole``
+    (6,) bool is set, also a sensor axis across the bone, so the term holds that
+    bone's whole orientation, its twist too.
     """
     q = np.asarray(sensors_cam, dtype=np.float64)
     w = np.asarray(weights, dtype=np.float64)
@@ -203,10 +227,15 @@ def orientation_targets(sensors_cam, weights, whole=None) -> kernel.Orient:
     whole = np.zeros(n, bool) if whole is None else np.asarray(whole, dtype=bool)
     if whole.shape != (n,):
         raise EnergyError(f"whole must name {n} sensors, got shape {whole.shape}")
+    axes = _BONE_LOCAL if axes is None else np.asarray(axes, dtype=np.float64)
+    if axes.shape != (n, 3) or not np.isfinite(axes).all():
+        raise EnergyError(f"bone axes must be finite ({n}, 3), got {axes.shape}")
     along, across = np.flatnonzero(w > 0), np.flatnonzero((w > 0) & whole)
     sensor = np.concatenate([along, across])
-    axis = np.concatenate([BONE_AXIS[along], _CROSS_AXIS[across]])
-    local = np.concatenate([_BONE_LOCAL[along], _CROSS_LOCAL[across]])
+    # The bone's axis in the sensor's frame: M_b⁻¹ [a_b].
+    axis = np.concatenate([quat.rotate(quat.conj(MOUNTS[along]), axes[along]),
+                           _CROSS_AXIS[across]])
+    local = np.concatenate([axes[along], _CROSS_LOCAL[across]])
     c = np.ascontiguousarray
     return kernel.Orient(c(IMU_BONE_INDEX[sensor], np.int32), c(local),
                          c(quat.rotate(quat.normalize(q[sensor]), axis)), c(w[sensor]))

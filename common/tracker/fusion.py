@@ -6,7 +6,9 @@ energy wins, and every parameter outside X_act comes from the inertial
 lookup's pose X_S^DB.  Both starts take X_S^DB's inactive parameters before
 optimising, so each hypothesis is optimised and scored exactly as it would
 be output.  With ``orient`` (variant ``hdbi``) both optimisations and the
-comparison use Eq. 3 plus the IMU orientation term.
+comparison use Eq. 3 plus the IMU orientation term.  The dense stage adds
+starts of its own: X_S^DB before t0, and X^last with either arm of X^DB
+after it (:func:`arm_starts`).
 See docs/tracker_stages.md, section 7.
 """
 from __future__ import annotations
@@ -16,10 +18,28 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.skeleton import N_PARAMS
+from common.skeleton import DOF_JOINT, DOF_TRANSLATION, INDEX, N_PARAMS, PARENTS
 from common.tracker.energy import EnergyError, Observation, check_params
 from common.tracker.optimize import SolveResult, Solver
 from common.tracker.visibility import Visibility
+
+
+
+def _below(root: int) -> np.ndarray:
+    joints = [j for j in range(len(PARENTS)) if _descends(j, root)]
+    return np.flatnonzero(np.isin(DOF_JOINT, joints) & ~DOF_TRANSLATION)
+
+
+def _descends(j: int, root: int) -> bool:
+    while j >= 0 and j != root:
+        j = PARENTS[j]
+    return j == root
+
+
+# Per arm: its start's name, the parameters from the upper arm down, elbow and hand.
+ARMS = tuple((f"last+{name}", _below(INDEX[f"{side}Arm"]),
+               np.array([INDEX[f"{side}ForeArm"], INDEX[f"{side}Hand"]]))
+              for name, side in (("larm", "Left"), ("rarm", "Right")))
 
 
 @dataclass(frozen=True)
@@ -28,8 +48,9 @@ class FusionResult:
     energy: float        # Eq. 3 (+ orientation term) of the chosen hypothesis; NaN when
                          # nothing was optimised
     which: str           # "db" (from X^DB), "last" (from X^last), "inertial" (from X_S^DB:
-                         # the dense stage's third start, or unsolved when nothing is seen)
-    results: dict = field(default_factory=dict)  # "db" / "last" (/ "inertial") -> its solve
+                         # the dense stage's third start, or unsolved when nothing is seen),
+                         # "last+larm" / "last+rarm" (X^last with an arm of X^DB)
+    results: dict = field(default_factory=dict)  # start -> its solve
     timings: dict = field(default_factory=dict)  # ms: "db", "last", "total"
 
 
@@ -67,14 +88,36 @@ def fuse(x_db, x_last, x_s_db, data: Observation, visibility: Visibility,
     return FusionResult(params, results[which].energy, which, results, timings)
 
 
+def arm_starts(x_last, x_db, joints, gate: float) -> dict[str, np.ndarray]:
+    """X^last with one arm's parameters taken from X^DB, per arm whose elbow or hand
+    that moves by more than ``gate`` (m); ``joints`` maps a pose to its joint positions.
+
+    Late fusion picks a whole start, so an arm X^last carries wrongly stays wrong
+    while the rest of X^DB loses: the recombination lets the database's arm win
+    where it fits better, and the rest of the body keep X^last.  A start whose
+    arm lies within the data term's gate of X^last's meets the same associations
+    and lands where X^last's solve does, so it is left out.
+    """
+    x_last, x_db = check_params(x_last), check_params(x_db)
+    here = joints(x_last)
+    out = {}
+    for name, cols, tips in ARMS:
+        x = x_last.copy()
+        x[cols] = x_db[cols]
+        if np.linalg.norm(joints(x)[tips] - here[tips], axis=1).max() > gate:
+            out[name] = x
+    return out
+
+
 def fuse_dense(x_db, x_last, x_s_db, image, active, solver, orient=None,
-               prior=None, inertial_start: bool = False) -> FusionResult:
+               prior=None, inertial_start: bool = False,
+               extra: dict[str, np.ndarray] | None = None) -> FusionResult:
     """Late fusion with the dense stage (variant ``dense``): the same two starts over
     the same X_act (``active``), the lower dense energy wins; ``image`` is
     ``DenseImage.observe``'s, ``prior`` the temporal term's predicted pose; ``solver`` a
     ``DenseSolver``, or a ``ThreadedSolver`` that solves the starts at once.  With
     ``inertial_start`` X_S^DB is a third start (before t0, when X^DB is the optical
-    hit)."""
+    hit); ``extra`` names more starts (:func:`arm_starts`)."""
     t0 = time.perf_counter()
     x_s_db = check_params(x_s_db)
     starts = {"db": check_params(x_db)}
@@ -82,6 +125,9 @@ def fuse_dense(x_db, x_last, x_s_db, image, active, solver, orient=None,
         starts["last"] = check_params(x_last)
     if inertial_start:
         starts["inertial"] = x_s_db
+    for name, x in (extra or {}).items():
+        starts[name] = check_params(x)
+
     inactive = np.ones(N_PARAMS, bool)
     inactive[active] = False
     if len(active) == 0:

@@ -35,9 +35,9 @@ from common.tracker import lookup
 from common.tracker.database import ActorDatabase
 from common.tracker.dense import DenseImage, DenseParams, DenseSolver, ThreadedSolver
 from common.tracker.drift import SENSOR_PARTS, DriftParams, HeadingCorrection
-from common.tracker.energy import Observation, observe, orientation_targets
+from common.tracker.energy import Observation, bone_axes, observe, orientation_targets
 from common.tracker.features import SENSOR_ROWS, heading_of, heading_quat
-from common.tracker.fusion import FusionResult, fuse, fuse_dense
+from common.tracker.fusion import FusionResult, arm_starts, fuse, fuse_dense
 from common.tracker.geodesic import N_EPS, Extrema, geodesic_extrema
 from common.tracker.imu_sync import ImuSample
 from common.tracker.mounting import MountEstimate
@@ -81,7 +81,9 @@ class TrackerSettings:
     # Whether the IMUs sit on known mounts (the nominal ones, or an estimate's).  A
     # calibration's template tracker does not know them yet, and before t0 nothing
     # (no orientation term) weighs against the wrong inertial hit of a sensor strapped
-    # on at an unknown angle, so it makes no inertial start before t0.
+    # on at an unknown angle, so it makes no inertial start before t0; and its model's
+    # bones are the template's, not the person's, so its orientation term compares the
+    # sensors' nominal axes rather than the bones' (energy.bone_axes).
     mounts_known: bool = True
     # IMU heading drift corrected from the depth fit after t0 (None: off, the default;
     # common.tracker.drift says when it pays).
@@ -165,8 +167,22 @@ class Tracker:
         self._orient_weights = settings.orient_weight * np.array(
             [n in settings.orient_sensors for n in IMU_NAMES], dtype=np.float64)
         self._orient_whole = np.array([n in settings.orient_whole for n in IMU_NAMES])
+        self._axes, self._axes_of = None, None
         # The root sets the Hips whole; the rest as the IMU term holds them.
         self._drift_whole = self._orient_whole | (np.array(IMU_NAMES) == "root")
+
+    def _joint_positions(self, params: np.ndarray) -> np.ndarray:
+        return self.model.joints(params)[0]
+
+    def _bone_axes(self) -> np.ndarray | None:
+        # The actor's bones, where the sensors are read in the model's bone frames:
+        # on known mounts, or through the mounts estimated on this model.
+        if not (self.settings.mounts_known or self.mounts is not None):
+            return None
+        fitted = self.model.fitted
+        if self._axes_of is not fitted:
+            self._axes, self._axes_of = bone_axes(fitted.actor.offsets), fitted
+        return self._axes
 
     @property
     def uses_imu(self) -> bool:
@@ -265,7 +281,7 @@ class Tracker:
         # 6-7 two local optimisations and late fusion
         weights = self._orient_weights if present is None else self._orient_weights * present
         orient = orientation_targets(self.orientation.sensors_in_camera(imu.quat), weights,
-                                     self._orient_whole) \
+                                     self._orient_whole, self._bone_axes()) \
             if var.orientation_term and aligned else None
         fused = None
         seen = len(v.active) if var.generative == "dense" else len(v.surface)
@@ -278,10 +294,13 @@ class Tracker:
             whole = self.segmenter.with_attached(seg)
             image = self.dense_image.observe(whole.mask, whole.points, whole.pixels, depth,
                                              scale)
+            arms = arm_starts(self.last, x_db, self._joint_positions,
+                              self.settings.dense.arm_gate) \
+                if self.settings.dense.arm_starts and aligned and self.last is not None else None
             fused = fuse_dense(x_db, self.last, x_s, image, v.active, self.dense_starts, orient,
                                self.dense_solver.predict(self.last, self.before),
                                inertial_start=not aligned and found.inertial is not None
-                               and found.kind == "optical")
+                               and found.kind == "optical", extra=arms)
             final, energy = fused.params, fused.energy
         else:
             fused = fuse(x_db, self.last, x_s, obs, v, self.solver, orient)
