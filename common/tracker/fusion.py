@@ -24,7 +24,6 @@ from common.tracker.optimize import SolveResult, Solver
 from common.tracker.visibility import Visibility
 
 
-
 def _below(root: int) -> np.ndarray:
     joints = [j for j in range(len(PARENTS)) if _descends(j, root)]
     return np.flatnonzero(np.isin(DOF_JOINT, joints) & ~DOF_TRANSLATION)
@@ -51,7 +50,7 @@ class FusionResult:
                          # the dense stage's third start, or unsolved when nothing is seen),
                          # "last+larm" / "last+rarm" (X^last with an arm of X^DB)
     results: dict = field(default_factory=dict)  # start -> its solve
-    timings: dict = field(default_factory=dict)  # ms: "db", "last", "total"
+    timings: dict = field(default_factory=dict)  # ms: per start, and "total"
 
 
 def fuse(x_db, x_last, x_s_db, data: Observation, visibility: Visibility,
@@ -90,7 +89,8 @@ def fuse(x_db, x_last, x_s_db, data: Observation, visibility: Visibility,
 
 def arm_starts(x_last, x_db, joints, gate: float) -> dict[str, np.ndarray]:
     """X^last with one arm's parameters taken from X^DB, per arm whose elbow or hand
-    that moves by more than ``gate`` (m); ``joints`` maps a pose to its joint positions.
+    the swap moves by more than ``gate`` (m); ``joints`` maps a pose to its joint
+    positions.
 
     Late fusion picks a whole start, so an arm X^last carries wrongly stays wrong
     while the rest of X^DB loses: the recombination lets the database's arm win
@@ -127,7 +127,6 @@ def fuse_dense(x_db, x_last, x_s_db, image, active, solver, orient=None,
         starts["inertial"] = x_s_db
     for name, x in (extra or {}).items():
         starts[name] = check_params(x)
-
     inactive = np.ones(N_PARAMS, bool)
     inactive[active] = False
     if len(active) == 0:
