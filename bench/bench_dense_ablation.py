@@ -1,10 +1,11 @@
 """What each term of the dense energy buys: the benchmark's recordings tracked with
 variant ``dense`` as configured, then with one term's weight set to 0 at a time,
-and without the arm starts of late fusion (``DenseParams.arm_starts``).
+and with the arm starts of late fusion switched (``DenseParams.arm_starts``; with
+``--arm-starts`` every setting has them, and the last column has not).
 
 Run: .venv/bin/python bench/bench_dense_ablation.py [--recordings DIR] [--db FILE]
                                                    [--terms model hidden arm_starts ...]
-                                                   [--jobs N]
+                                                   [--arm-starts] [--jobs N]
 
 ``--recordings`` defaults to the benchmark's (``bench/benchmark.py`` writes them),
 ``--db`` to the cached default database.  Prints a markdown table of the mean
@@ -46,16 +47,21 @@ def main() -> None:
     ap.add_argument("--terms", nargs="+", default=[*TERMS, "arm_starts"],
                     choices=[*TERMS, "arm_starts"])
     ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--arm-starts", action="store_true",
+                    help="every setting with the arm starts (the last column without)")
     args = ap.parse_args()
     recs = sorted(str(p) for p in Path(args.recordings).glob("*.rec"))
     if not recs:
         raise SystemExit(f"no recordings (*.rec) in {args.recordings}: run bench/benchmark.py")
     data = str(config.data_dir(args.data))
-    settings = {"dense": DenseParams()}
-    settings |= {f"no {t}": DenseParams(weights=dataclasses.replace(DenseWeights(), **{t: 0.0}))
-                 for t in args.terms if t in TERMS}
+    base = DenseParams(arm_starts=args.arm_starts)
+    settings = {"dense": base}
+    settings |= {f"no {t}": dataclasses.replace(
+        base, weights=dataclasses.replace(DenseWeights(), **{t: 0.0}))
+        for t in args.terms if t in TERMS}
     if "arm_starts" in args.terms:
-        settings["no arm starts"] = DenseParams(arm_starts=False)
+        name = "no arm starts" if args.arm_starts else "arm starts"
+        settings[name] = dataclasses.replace(base, arm_starts=not args.arm_starts)
     with ProcessPoolExecutor(max(1, args.jobs)) as pool:
         futures = {name: pool.submit(track_all, recs, args.db, data, w)
                    for name, w in settings.items()}

@@ -103,7 +103,9 @@ class DenseParams:
     silhouette_margin: int = 40   # px around the person where nearest person pixels are
                                   #   known; farther model points use the box's border
     velocity_decay: float = 0.5   # the predicted pose: last + this × (last - the one before)
-    arm_starts: bool = True       # after t0, also X^last with either arm of X^DB (fusion.arm_starts)
+    arm_starts: bool = False      # after t0, also X^last with either arm of X^DB (fusion.arm_starts):
+                                  #   a fifth less error, a fifth more frame time, so opt-in
+                                  #   (DESIGN's 120 frames/s; docs/benchmark.md, "Arm starts")
     arm_gate: float = 0.15        # m: an arm start moving elbow and hand
                                   #   less than this from X^last's is left out (the data
                                   #   term's gate: it meets X^last's associations)

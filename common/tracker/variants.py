@@ -53,8 +53,7 @@ _ALL = (
             orientation_term=True),
     Variant("dense", "the dense generative stage: the model against every visible pixel, "
                      "the silhouette and the IMU axes, started from the inertial hit and "
-                     "the last pose (and the last pose with either arm of the inertial hit)",
-            orientation_term=True, optical_lookup=False,
+                     "the last pose", orientation_term=True, optical_lookup=False,
             inertial_before_t0=True, generative="dense"),
     Variant("hdbr", "hdb whose optical lookup searches the poses' rendered extrema",
             optical_index="rendered"),
