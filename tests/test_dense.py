@@ -477,6 +477,37 @@ def test_a_held_out_clip_tracks_end_to_end(recording):
     assert err[tracking].mean() < 0.06
 
 
+def test_the_tracker_solves_arm_starts_only_when_asked(recording):
+    """``DenseParams.arm_starts`` reaches late fusion after t0: with it (and no gate)
+    frames are fused from "last+larm" / "last+rarm" starts too; without it, never."""
+    from common.tracker.factory import tracker_factory
+    from common.tracker.session import TrackingSession
+    db = PoseDatabase.build(config.data_dir(), clips=STACK_DB_CLIPS, progress=False)
+    reader = RecordingReader(recording)
+    actor = Skeleton.from_meta(reader.meta["actor"])
+
+    def starts(params):
+        make = tracker_factory(actor, db, "dense", config.data_dir(),
+                               TrackerSettings(dense=params))
+        session, seen = None, []
+        for _, _, payload in reader:
+            msg = schema.decode(payload)
+            if isinstance(msg, schema.ImuBundle) and session is not None:
+                session.on_imu(msg)
+            elif isinstance(msg, schema.DepthFrame):
+                session = session or TrackingSession(make(msg.intrinsics()), "test")
+                _, result = session.on_depth(msg)
+                fusion = result.trace.fusion
+                seen.append((result.state, set(fusion.results) if fusion else set()))
+        return seen
+
+    arms = {"last+larm", "last+rarm"}
+    on = starts(DenseParams(arm_starts=True, arm_gate=0.0))
+    assert any(arms <= s for state, s in on if state == "tracking")
+    assert not any(arms & s for state, s in on if state != "tracking")   # after t0 only
+    assert not any(arms & s for _, s in starts(DenseParams()))
+
+
 def test_dense_settings_are_checked(scene):
     with pytest.raises(EnergyError, match="sigma_model"):
         DenseSolver(scene.pose, scene.rig.intr,
