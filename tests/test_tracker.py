@@ -128,6 +128,40 @@ def test_t0_from_several_sensors_facing_as_the_hips():
         o.offer(hips, q_s, up, names)
 
 
+def test_t0_waits_for_frames_that_agree():
+    """A fit flipped front to back in some t0 frames (as tracked from 4.5 s into the
+    demo's dance: six frames 70° one way, four 120° the other) does not enter the
+    alignment: the window slides on until ten frames agree, and A is theirs."""
+    up = np.array([0.0, 1.0, 0.0])
+    w = quat.from_axis_angle(np.array([1.0, 0.0, 0.0]), -np.pi / 2)   # IMU +z -> camera +y
+    a_true = quat.mul(quat.from_axis_angle(up, 0.9), w)
+    hips = quat.mul(quat.from_axis_angle(up, np.linspace(np.pi - 0.2, np.pi + 0.2, 16))[:, None],
+                    quat.from_axis_angle(np.array([1.0, 0.0, 0.0]), 0.05)).reshape(-1, 4)
+    q_s = quat.mul(quat.conj(a_true), quat.mul(hips, MOUNTS[0]))
+    flipped = quat.mul(quat.from_axis_angle(up, np.pi), hips)
+    tracked = np.concatenate([flipped[:4], hips[4:]])
+    o = RootOrientation(frames=10)
+    done = [o.offer(h, q, up) for h, q in zip(tracked, q_s)]
+    assert done.index(True) == 13 and o.disagreed == 4
+    assert np.degrees(2 * quat.angle_between(o.alignment, a_true)) < 1e-6
+    # Frames that agree within agree_deg are averaged, not passed over.
+    noisy = quat.mul(quat.from_axis_angle(up, np.radians(np.tile([-8.0, 8.0], 5))), hips[:10])
+    o = RootOrientation(frames=10)
+    assert [o.offer(h, q, up) for h, q in zip(noisy, q_s)][-1] and o.disagreed == 0
+
+
+@pytest.mark.parametrize("turn_deg, faces", [(0, True), (40, True), (-40, True), (50, False),
+                                             (180, False), (130, False)])
+def test_a_t0_fit_must_face_the_camera(turn_deg, faces):
+    """Hips turned π about the vertical face the camera (-z); a fit turned more than
+    FACING_DEG from that, a flipped one above all, is no t0 frame."""
+    from common.tracker.orientation import faces_camera
+    up = np.array([0.0, 1.0, 0.0])
+    hips = quat.mul(quat.from_axis_angle(up, np.pi + np.radians(turn_deg)),
+                    quat.from_axis_angle(np.array([1.0, 0.0, 0.0]), 0.3))   # bent forward
+    assert faces_camera(hips) is faces
+
+
 def test_front_direction_follows_the_root_sensor():
     o = RootOrientation(frames=1)
     hips0 = quat.from_axis_angle(np.array([0.0, 1.0, 0.0]), np.pi)  # facing the camera

@@ -13,13 +13,19 @@ camera space: q_X,b(t) = A ∘ q_S,b(t), and the paper's choice is
 A = q_X,root(t0) ∘ q_S,root(t0)⁻¹.
 
 One tracked pose is a noisy X(t0): its Hips rotation is off by several
-degrees in every direction, and that error stays in every later frame.  Two
+degrees in every direction, and that error stays in every later frame.  Three
 things make A sturdier here (docs/tracker_stages.md, section 3):
 - gravity: when the floor plane is known, A must map the IMU's +z onto the
   floor normal, which leaves only the heading about it unknown;
-- averaging: t0 is not one frame but the first ``frames`` frames that face
-  the camera; the heading is their circular mean (without a floor, A is the
-  quaternion mean of the per-frame alignments, the paper's A averaged).
+- averaging: t0 is not one frame but ``frames`` frames that face the camera;
+  the heading is their circular mean (without a floor, A is the quaternion
+  mean of the per-frame alignments, the paper's A averaged);
+- agreement: each of those frames' alignments must lie within ``agree_deg``
+  of their mean.  A fit flipped front to back (a torso plane looks the same
+  from behind) gives an alignment 180° off, and averaged in, it turns every
+  sensor tens of degrees for the whole session; so the frames are a sliding
+  window, and t0 waits until the last ``frames`` of them agree (the pipeline
+  also offers only frames whose fit faces the camera, :func:`faces_camera`).
 Until then the tracker runs on depth alone (state "init").
 """
 from __future__ import annotations
@@ -35,6 +41,15 @@ _ROOT = 0  # index of the root sensor in IMU_NAMES
 _FORWARD = np.array([0.0, 0.0, 1.0])  # body front in the T-pose rest
 _IMU_UP = np.array([0.0, 0.0, 1.0])
 CALIBRATION_FRAMES = 10
+# The t0 windows measured split in two: 0.7-9.5° (offline: the benchmark's and 20 starts
+# into the demo's dance, on the true and the template skeleton) or up to 19° (a live
+# template tracker's first frames) where every fit was right, 74-180° where some fits
+# had flipped front to back.
+AGREE_DEG = 30.0
+# A t0 frame's fitted Hips face the camera within this: the frame's torso plane does
+# (within TrackerSettings.frontal_deg), and a fit that agrees with it, up to its heading
+# noise, cannot face away.
+FACING_DEG = 45.0
 
 
 def _horizontal(v: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -45,10 +60,12 @@ def _horizontal(v: np.ndarray, up: np.ndarray) -> np.ndarray:
 class RootOrientation:
     """The camera↔IMU alignment fixed at t0, and f(t) after it."""
 
-    def __init__(self, frames: int = CALIBRATION_FRAMES):
+    def __init__(self, frames: int = CALIBRATION_FRAMES, agree_deg: float = AGREE_DEG):
         self.frames = frames
+        self.agree_deg = agree_deg
         self.alignment: np.ndarray | None = None  # A: IMU frame -> camera space
         self._samples: list[tuple[np.ndarray, np.ndarray, str]] = []
+        self.disagreed = 0   # windows of t0 frames passed over because they disagreed
 
     @property
     def calibrated(self) -> bool:
@@ -75,8 +92,17 @@ class RootOrientation:
         bones = np.concatenate([b for b, _, _ in self._samples])
         q_s = np.concatenate([q for _, q, _ in self._samples])
         mounts = MOUNTS[[IMU_NAMES.index(n) for _, _, ns in self._samples for n in ns]]
-        self.alignment = _gravity_alignment(bones, q_s, up, mounts) if up is not None \
-            else _mean_alignment(bones, q_s, mounts)
+        per_sample = _gravity_alignments(bones, q_s, up, mounts) if up is not None \
+            else _paper_alignments(bones, q_s, mounts)
+        mean = _mean_quat(per_sample)
+        # Frames are compared, not sensors: the stand-in's legs and head each face a
+        # little aside of the Hips, every frame alike.
+        per_frame = np.array([_mean_quat(f) for f in np.split(per_sample, self.frames)])
+        if spread_deg(per_frame, mean) > self.agree_deg:
+            self._samples.pop(0)        # slide on: the next frame may complete a window
+            self.disagreed += 1
+            return False
+        self.alignment = mean
         self._samples.clear()
         return True
 
@@ -110,28 +136,49 @@ class RootOrientation:
         return quat.rotate(self.hips_rotation(q_s_root), _FORWARD)
 
 
-def _mean_alignment(bones: np.ndarray, q_s: np.ndarray, mounts: np.ndarray) -> np.ndarray:
-    """The paper's A per sample, averaged (principal eigenvector of Σ q qᵀ)."""
-    per_frame = quat.mul(quat.mul(bones, mounts), quat.conj(q_s))
-    _, vecs = np.linalg.eigh(per_frame.T @ per_frame)
-    return quat.canonical(vecs[:, -1])
+def faces_camera(hips_rot: np.ndarray, max_deg: float = FACING_DEG) -> bool:
+    """Whether a camera-space Hips rotation's front (the rest pose's +z) points, in the
+    horizontal, within ``max_deg`` of the camera (-z).  The torso plane of a t0 frame
+    looks the same from behind, and a fit flipped front to back would align every
+    sensor 180° off."""
+    f = quat.rotate(np.asarray(hips_rot, float), _FORWARD)
+    return math.degrees(math.atan2(abs(f[0]), -f[2])) <= max_deg
 
 
-def _gravity_alignment(bones: np.ndarray, q_s: np.ndarray, up: np.ndarray,
-                       mounts: np.ndarray) -> np.ndarray:
-    """A with A[+z_IMU] = up; its heading about ``up`` the circular mean over the samples
-    of the angle between the bone's front (+z of its frame, horizontal enough in the
-    frontal standing frames of t0) as tracked and as the sensor measures it."""
+def _paper_alignments(bones: np.ndarray, q_s: np.ndarray, mounts: np.ndarray) -> np.ndarray:
+    """The paper's A per sample, A = q_X,b ∘ M_b ∘ q_S,b⁻¹ (n, 4)."""
+    return quat.mul(quat.mul(bones, mounts), quat.conj(q_s))
+
+
+def _gravity_alignments(bones: np.ndarray, q_s: np.ndarray, up: np.ndarray,
+                        mounts: np.ndarray) -> np.ndarray:
+    """A per sample with A[+z_IMU] = up (n, 4); its heading about ``up`` the angle
+    between the bone's front (+z of its frame, horizontal enough in the frontal
+    standing frames of t0) as tracked and as the sensor measures it."""
     up = up / np.linalg.norm(up)
     g = quat.arc(_IMU_UP, up)
     imu_bones = quat.mul(quat.mul(g, q_s), quat.conj(mounts))
-    angles = []
+    out = []
     for tracked, measured in zip(bones, imu_bones):
         a = _horizontal(quat.rotate(measured, _FORWARD), up)
         b = _horizontal(quat.rotate(tracked, _FORWARD), up)
-        angles.append(math.atan2(float(np.dot(np.cross(a, b), up)), float(np.dot(a, b))))
-    psi = math.atan2(np.mean(np.sin(angles)), np.mean(np.cos(angles)))
-    return quat.normalize(quat.mul(quat.from_axis_angle(up, psi), g))
+        psi = math.atan2(float(np.dot(np.cross(a, b), up)), float(np.dot(a, b)))
+        out.append(quat.mul(quat.from_axis_angle(up, psi), g))
+    return quat.normalize(np.array(out))
+
+
+def _mean_quat(q: np.ndarray) -> np.ndarray:
+    """Rotation mean (principal eigenvector of Σ q qᵀ, which maximises Σ cos²(θ_i / 2)
+    over the angles θ_i to each q): for rotations R(ψ_i) ∘ g about one axis, exactly
+    R(circular mean of the ψ_i) ∘ g."""
+    _, vecs = np.linalg.eigh(q.T @ q)
+    return quat.canonical(vecs[:, -1])
+
+
+def spread_deg(q: np.ndarray, mean: np.ndarray) -> float:
+    """The largest angle (degrees) between any of the rotations ``q`` (n, 4) and ``mean``."""
+    dots = np.clip(np.abs(q @ mean), 0.0, 1.0)
+    return float(np.degrees(2.0 * np.arccos(dots.min())))
 
 
 def torso_front(points: np.ndarray, centroid: np.ndarray) -> tuple[np.ndarray, float]:

@@ -42,7 +42,8 @@ from common.tracker.geodesic import N_EPS, Extrema, geodesic_extrema
 from common.tracker.imu_sync import ImuSample
 from common.tracker.mounting import MountEstimate
 from common.tracker.optimize import Solver, SolverParams
-from common.tracker.orientation import HeadingStandIn, RootOrientation, torso_front
+from common.tracker.orientation import (HeadingStandIn, RootOrientation, faces_camera,
+                                         torso_front)
 from common.tracker.rendered_index import RenderedIndex
 from common.tracker.segmentation import Segmentation, Segmenter
 from common.tracker.variants import Variant, variant as variant_named
@@ -419,6 +420,8 @@ class Tracker:
         if math.degrees(math.acos(min(1.0, -front[2]))) > self.settings.frontal_deg:
             return
         _, rot = self.model.joints(params)
+        if not faces_camera(rot[0]):   # a fit flipped front to back: not a t0 frame
+            return
         up = self.segmenter.up()
         if imu.ok[_ROOT_IMU]:
             self.orientation.offer(rot[0], imu.quat[_ROOT_IMU], up, "root")
