@@ -1,11 +1,11 @@
 """What each term of the dense energy buys: the benchmark's recordings tracked with
 variant ``dense`` as configured, then with one term's weight set to 0 at a time,
-and with the arm starts of late fusion switched (``DenseParams.arm_starts``; with
-``--arm-starts`` every setting has them, and the last column has not).
+and with the arm starts of late fusion off (``DenseParams.arm_starts``; every
+other setting has them as ``--arm-starts MODE`` says, screened by default).
 
 Run: .venv/bin/python bench/bench_dense_ablation.py [--recordings DIR] [--db FILE]
                                                    [--terms model hidden arm_starts ...]
-                                                   [--arm-starts] [--jobs N]
+                                                   [--arm-starts MODE] [--jobs N]
 
 ``--recordings`` defaults to the benchmark's (``bench/benchmark.py`` writes them),
 ``--db`` to the cached default database.  Prints a markdown table of the mean
@@ -21,7 +21,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from common import config
-from common.tracker.dense import DenseParams, DenseWeights
+from common.tracker.dense import ARM_STARTS, DenseParams, DenseWeights
 
 TERMS = ("model", "silhouette", "data", "hidden", "orient", "temporal")
 
@@ -47,8 +47,8 @@ def main() -> None:
     ap.add_argument("--terms", nargs="+", default=[*TERMS, "arm_starts"],
                     choices=[*TERMS, "arm_starts"])
     ap.add_argument("--jobs", type=int, default=1)
-    ap.add_argument("--arm-starts", action="store_true",
-                    help="every setting with the arm starts (the last column without)")
+    ap.add_argument("--arm-starts", choices=ARM_STARTS, default=DenseParams.arm_starts,
+                    help="the arm starts of every setting but the last column's (off)")
     args = ap.parse_args()
     recs = sorted(str(p) for p in Path(args.recordings).glob("*.rec"))
     if not recs:
@@ -59,9 +59,8 @@ def main() -> None:
     settings |= {f"no {t}": dataclasses.replace(
         base, weights=dataclasses.replace(DenseWeights(), **{t: 0.0}))
         for t in args.terms if t in TERMS}
-    if "arm_starts" in args.terms:
-        name = "no arm starts" if args.arm_starts else "arm starts"
-        settings[name] = dataclasses.replace(base, arm_starts=not args.arm_starts)
+    if "arm_starts" in args.terms and args.arm_starts != "off":
+        settings["no arm starts"] = dataclasses.replace(base, arm_starts="off")
     with ProcessPoolExecutor(max(1, args.jobs)) as pool:
         futures = {name: pool.submit(track_all, recs, args.db, data, w)
                    for name, w in settings.items()}

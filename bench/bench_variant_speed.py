@@ -12,9 +12,10 @@ Run it pinned to one core:
 ``taskset -c 0 .venv/bin/python bench/bench_variant_speed.py --variants hdbi dense``
 (default recordings: the benchmark's, ``bench/benchmark.py`` makes them).
 ``--variants dense/threads=1 dense/threads=2`` compares the dense stage's
-starts solved one after another and at once, ``dense dense/arm_starts=0`` the
-stage with and without its arm starts (``DenseParams.arm_starts``); settings
-join with commas (``dense/threads=2,arm_starts=0``).
+starts solved one after another and at once, ``dense/arm_starts=off dense
+dense/arm_starts=all`` the stage without its arm starts, screened (the default)
+and every one solved (``DenseParams.arm_starts``, ``screen_iter``); settings
+join with commas (``dense/threads=2,arm_starts=off``).
 """
 from __future__ import annotations
 
@@ -27,15 +28,16 @@ import numpy as np
 
 from common import config
 from common.tracker.database import PoseDatabase
-from common.tracker.dense import DenseParams
+from common.tracker.dense import ARM_STARTS, DenseParams
 from common.tracker.pipeline import TrackerSettings
 from common.tracker.variants import NAMES
 from services.eval import track_recording
 
 
 def configuration(text: str) -> tuple[str, TrackerSettings]:
-    """``VARIANT`` or ``VARIANT/KEY=VALUE,...`` (keys ``threads``, a count, and
-    ``arm_starts``, 0 or 1): a variant and the settings it runs with."""
+    """``VARIANT`` or ``VARIANT/KEY=VALUE,...`` (keys ``threads``, a count,
+    ``arm_starts``, off, screened or all, and ``screen_iter``, a count): a variant and
+    the settings it runs with."""
     name, _, rest = text.partition("/")
     if name not in NAMES:
         raise argparse.ArgumentTypeError(f"unknown variant {name!r} (choose from {NAMES})")
@@ -44,11 +46,14 @@ def configuration(text: str) -> tuple[str, TrackerSettings]:
         key, _, value = item.partition("=")
         if key == "threads" and value.isdigit() and int(value) >= 1:
             threads = int(value)
-        elif key == "arm_starts" and value in ("0", "1"):
-            dense = dataclasses.replace(dense, arm_starts=value == "1")
+        elif key == "arm_starts" and value in ARM_STARTS:
+            dense = dataclasses.replace(dense, arm_starts=value)
+        elif key == "screen_iter" and value.isdigit():
+            dense = dataclasses.replace(dense, screen_iter=int(value))
         else:
             raise argparse.ArgumentTypeError(
-                f"expected VARIANT/threads=N or VARIANT/arm_starts=0|1, got {text!r}")
+                f"expected VARIANT/threads=N, arm_starts={'|'.join(ARM_STARTS)} or "
+                f"screen_iter=N, got {text!r}")
     return name, TrackerSettings(threads=threads, dense=dense)
 
 
@@ -73,7 +78,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--variants", nargs="+", default=["hdbi", "dense"],
                     help="variants, each VARIANT or VARIANT/KEY=VALUE,... with threads=N (the "
-                         "dense stage's threads) or arm_starts=0|1")
+                         "dense stage's threads), arm_starts=off|screened|all, screen_iter=N")
     ap.add_argument("--recordings", type=Path,
                     default=config.cache_dir() / "benchmark/recordings")
     ap.add_argument("--rounds", type=int, default=3)

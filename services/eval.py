@@ -20,7 +20,7 @@ from common import config
 from common.sensors import IMU_NAMES
 from common.skeleton import EVAL_JOINTS, Skeleton
 from common.tracker.database import DatabaseError, PoseDatabase
-from common.tracker.dense import DenseParams
+from common.tracker.dense import DenseParams, add_arm_starts_argument
 from common.tracker.drift import DriftParams
 from common.tracker.calibration import BONES, LIMB_BONES, bone_lengths
 from common.tracker.factory import (TrackerBuildError, TrackerFactory, calibrating_factory,
@@ -62,10 +62,7 @@ def add_parser(sub) -> None:
                    metavar="N", help="threads the dense stage solves a frame's starts on at "
                                      f"once (default: {TrackerSettings.threads}; 1: one "
                                      "after another; the poses are the same)")
-    p.add_argument("--arm-starts", action="store_true",
-                   help="dense: also start each frame's fit from the last pose with either "
-                        "arm of the database pose (a fifth less error on the benchmark, a "
-                        "fifth more time a frame; docs/benchmark.md)")
+    add_arm_starts_argument(p)
     p.add_argument("--actor", choices=ACTORS, default="recording",
                    help="the skeleton the tracker gets: recording (the meta's actor, the "
                         "default: the truth, for ablations), estimate (calibrated from the "

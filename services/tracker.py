@@ -51,7 +51,7 @@ from common.net.service import Service, ServiceStopped
 from common.net.transport import Keys, TransportError, add_zenoh_args, check_name, config_from_args
 from common.skeleton import Skeleton
 from common.tracker.database import DatabaseError, PoseDatabase
-from common.tracker.dense import DenseParams
+from common.tracker.dense import DenseParams, add_arm_starts_argument
 from common.tracker.drift import DriftParams
 from common.tracker.factory import TrackerBuildError, calibrating_factory, tracker_factory
 from common.tracker.live import LiveSettings, LiveSettingsError, LiveTracker, process_figures
@@ -240,10 +240,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    metavar="N", help="threads the dense stage solves a frame's starts on at "
                                      f"once (default: {TrackerSettings.threads}; 1: one "
                                      "after another; the poses are the same)")
-    p.add_argument("--arm-starts", action="store_true",
-                   help="dense: also start each frame's fit from the last pose with either "
-                        "arm of the database pose (a fifth less error on the benchmark, a "
-                        "fifth more time a frame; docs/benchmark.md)")
+    add_arm_starts_argument(p)
     p.add_argument("--data", help="data folder (default: $FUSEPOSE_DATA or ../shared/data)")
     add_zenoh_args(p)
     return p
@@ -304,7 +301,7 @@ def _setup(args: argparse.Namespace):
                "depth_timeout_s": settings.depth_timeout_s, "imu_only_hz": settings.imu_only_hz,
                "trust_clocks": settings.trust_clocks,
                "drift_correction": bool(args.drift_correction), "threads": args.threads,
-               "arm_starts": bool(args.arm_starts),
+               "arm_starts": args.arm_starts,
                "setup_s": steps.seconds, "warm_up": warm.to_info()}
     return name, keys, zconfig, live, summary
 

@@ -440,6 +440,33 @@ def test_late_fusion_takes_an_arm_of_the_database_pose(scene):
     assert error(fused.params) < 0.5 * error(plain.params)
 
 
+def test_a_screened_start_goes_on_only_when_it_is_ahead_of_the_last_pose(scene):
+    """Screened, an extra start that fits better than X^last after ``screen``
+    iterations is solved in full and wins as it does unscreened; one that fits worse
+    is dropped after them (absent from the results), whatever it might have reached."""
+    from common.tracker.fusion import arm_starts, fuse_dense
+    solver = DenseSolver(scene.pose, scene.rig.intr)
+    larm = _arm_columns("larm")
+    last = scene.truth.copy()
+    last[larm] += 1.0
+    db = scene.truth.copy()
+    body = np.setdiff1d(np.arange(6, N_PARAMS), larm)
+    db[body] += np.random.default_rng(3).normal(0, 0.3, len(body))
+    good = arm_starts(last, db, lambda x: scene.pose.joints(x)[0], 0.15)
+    for k in (0, 1):
+        fused = fuse_dense(db, last, db, scene.image, ALL, solver, extra=good, screen=k)
+        assert fused.which == "last+larm"
+        assert len(fused.results["last+larm"].history) - 1 == solver.params.n_iter - k
+    worse = scene.truth.copy()
+    worse[larm] += 1.5
+    near = fuse_dense(db, scene.truth, db, scene.image, ALL, solver,
+                      extra={"last+larm": worse}, screen=1)
+    assert set(near.results) == {"db", "last"} and near.which == "last"
+    # Without X^last nothing is screened against: the start is solved like any other.
+    alone = fuse_dense(db, None, db, scene.image, ALL, solver, extra={"x": worse}, screen=1)
+    assert set(alone.results) == {"db", "x"}
+
+
 def test_threaded_solves_equal_the_sequential_ones(scene):
     """Starts solved at once on threads (each with its own buffers and normal cache)
     give the poses and energies of solving them one after another, bit for bit."""
@@ -478,8 +505,9 @@ def test_a_held_out_clip_tracks_end_to_end(recording):
 
 
 def test_the_tracker_solves_arm_starts_only_when_asked(recording):
-    """``DenseParams.arm_starts`` reaches late fusion after t0: with it (and no gate)
-    frames are fused from "last+larm" / "last+rarm" starts too; without it, never."""
+    """``DenseParams.arm_starts`` reaches late fusion after t0: "all" (and no gate)
+    fuses frames from "last+larm" / "last+rarm" starts too, "off" never, "screened"
+    (the default) in the frames where one is below X^last after an iteration."""
     from common.tracker.factory import tracker_factory
     from common.tracker.session import TrackingSession
     db = PoseDatabase.build(config.data_dir(), clips=STACK_DB_CLIPS, progress=False)
@@ -502,10 +530,14 @@ def test_the_tracker_solves_arm_starts_only_when_asked(recording):
         return seen
 
     arms = {"last+larm", "last+rarm"}
-    on = starts(DenseParams(arm_starts=True, arm_gate=0.0))
+    on = starts(DenseParams(arm_starts="all", arm_gate=0.0))
     assert any(arms <= s for state, s in on if state == "tracking")
     assert not any(arms & s for state, s in on if state != "tracking")   # after t0 only
-    assert not any(arms & s for _, s in starts(DenseParams()))
+    assert not any(arms & s for _, s in starts(DenseParams(arm_starts="off")))
+    # Screened: some frames keep an arm start, most let them go.
+    kept = [len(arms & s) for state, s in starts(DenseParams(arm_gate=0.0))
+            if state == "tracking"]
+    assert 0 < sum(kept) < len(arms) * len(kept) / 2
 
 
 def test_dense_settings_are_checked(scene):
@@ -516,4 +548,8 @@ def test_dense_settings_are_checked(scene):
         DenseSolver(scene.pose, scene.rig.intr, DenseParams(n_iter=-1))
     with pytest.raises(EnergyError, match="arm_gate"):
         DenseSolver(scene.pose, scene.rig.intr, DenseParams(arm_gate=-0.1))
+    with pytest.raises(EnergyError, match="arm_starts in"):
+        DenseSolver(scene.pose, scene.rig.intr, DenseParams(arm_starts=True))
+    with pytest.raises(EnergyError, match="screen_iter"):
+        DenseSolver(scene.pose, scene.rig.intr, DenseParams(screen_iter=4))
     assert TrackerSettings().dense == DenseParams()

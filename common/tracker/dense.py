@@ -44,6 +44,7 @@ from common.tracker.energy import (EnergyError, PoseModel, check_orient, check_p
                                    coarse_vertices)
 
 TERM_NAMES = ("model", "silhouette", "data", "orient", "temporal", "limits", "hidden")
+ARM_STARTS = ("off", "screened", "all")
 
 
 @dataclass(frozen=True)
@@ -103,9 +104,13 @@ class DenseParams:
     silhouette_margin: int = 40   # px around the person where nearest person pixels are
                                   #   known; farther model points use the box's border
     velocity_decay: float = 0.5   # the predicted pose: last + this × (last - the one before)
-    arm_starts: bool = False      # after t0, also X^last with either arm of X^DB (fusion.arm_starts):
-                                  #   a fifth less error, a fifth more frame time, so opt-in
-                                  #   (DESIGN's 120 frames/s; docs/benchmark.md, "Arm starts")
+    arm_starts: str = "screened"  # after t0, also X^last with either arm of X^DB
+                                  #   (fusion.arm_starts): "all" solves every one (a fifth
+                                  #   more frame time), "screened" goes on only with those
+                                  #   below X^last after screen_iter iterations, "off"
+                                  #   makes none (docs/benchmark.md, "Arm starts")
+    screen_iter: int = 1          # LM iterations an arm start gets before it must be
+                                  #   below X^last (0: compared as they start)
     arm_gate: float = 0.15        # m: an arm start moving elbow and hand
                                   #   less than this from X^last's is left out (the data
                                   #   term's gate: it meets X^last's associations)
@@ -255,6 +260,16 @@ def _samples(points: np.ndarray, pixels: np.ndarray, width: int, target: int) ->
     return np.ascontiguousarray(points[keep])
 
 
+def add_arm_starts_argument(parser) -> None:
+    """``--arm-starts [MODE]`` of ``fusepose eval`` and ``fusepose tracker``."""
+    parser.add_argument("--arm-starts", nargs="?", const="all", choices=ARM_STARTS,
+                        default=DenseParams.arm_starts, metavar="MODE",
+                        help="dense: also start each frame's fit from the last pose with "
+                             "either arm of the database pose: screened (the default: "
+                             "only those below the last pose after one iteration go on), "
+                             "all (every one; MODE left out), off (docs/benchmark.md)")
+
+
 class DenseSolver:
     """Minimises the dense energy from a start pose over a set of active parameters."""
 
@@ -314,9 +329,10 @@ class DenseSolver:
                            self._history[:n_iter + 1].copy(), (time.perf_counter() - t0) * 1e3)
 
     def solve_each(self, starts, image: kernel.Image, active, orient: Orient | None = None,
-                   prior: np.ndarray | None = None) -> list[DenseResult]:
+                   prior: np.ndarray | None = None,
+                   n_iter: int | None = None) -> list[DenseResult]:
         """:meth:`solve` from each of ``starts``, one after another."""
-        return [self.solve(x0, image, active, orient, prior) for x0 in starts]
+        return [self.solve(x0, image, active, orient, prior, n_iter) for x0 in starts]
 
     def twin(self) -> "DenseSolver":
         """A solver of the same model and settings with buffers of its own, so another
@@ -345,16 +361,18 @@ class ThreadedSolver:
         self._pool = ThreadPoolExecutor(threads - 1, thread_name_prefix="dense-solve")
 
     def solve_each(self, starts, image: kernel.Image, active, orient: Orient | None = None,
-                   prior: np.ndarray | None = None) -> list[DenseResult]:
+                   prior: np.ndarray | None = None,
+                   n_iter: int | None = None) -> list[DenseResult]:
         starts = list(starts)
         if len(starts) < 2:
-            return self.solver.solve_each(starts, image, active, orient, prior)
+            return self.solver.solve_each(starts, image, active, orient, prior, n_iter)
         views = [image] + [image._replace(normals=n, normal_seen=seen)
                            for n, seen in self._caches]
         n = min(len(self._twins), len(starts))
 
         def share(k: int) -> list[tuple[int, DenseResult]]:
-            return [(i, self._twins[k].solve(starts[i], views[k], active, orient, prior))
+            return [(i, self._twins[k].solve(starts[i], views[k], active, orient, prior,
+                                             n_iter))
                     for i in range(k, len(starts), n)]
 
         others = [self._pool.submit(share, k) for k in range(1, n)]
@@ -376,6 +394,10 @@ def _check(p: DenseParams) -> None:
         bad.append("velocity_decay in [0, 1]")
     if not (math.isfinite(p.arm_gate) and p.arm_gate >= 0):
         bad.append("arm_gate")
+    if p.arm_starts not in ARM_STARTS:
+        bad.append(f"arm_starts in {ARM_STARTS}")
+    if not (isinstance(p.screen_iter, int) and 0 <= p.screen_iter <= p.n_iter):
+        bad.append("screen_iter in [0, n_iter]")
     w = p.weights
     sigmas = ("sigma_model", "gate_model", "sigma_sil", "sigma_data", "gate_data",
               "sigma_hidden", "gate_hidden",

@@ -111,13 +111,16 @@ def arm_starts(x_last, x_db, joints, gate: float) -> dict[str, np.ndarray]:
 
 def fuse_dense(x_db, x_last, x_s_db, image, active, solver, orient=None,
                prior=None, inertial_start: bool = False,
-               extra: dict[str, np.ndarray] | None = None) -> FusionResult:
+               extra: dict[str, np.ndarray] | None = None,
+               screen: int | None = None) -> FusionResult:
     """Late fusion with the dense stage (variant ``dense``): the same two starts over
     the same X_act (``active``), the lower dense energy wins; ``image`` is
     ``DenseImage.observe``'s, ``prior`` the temporal term's predicted pose; ``solver`` a
     ``DenseSolver``, or a ``ThreadedSolver`` that solves the starts at once.  With
     ``inertial_start`` X_S^DB is a third start (before t0, when X^DB is the optical
-    hit); ``extra`` names more starts (:func:`arm_starts`)."""
+    hit); ``extra`` names more starts (:func:`arm_starts`).  With ``screen`` (and
+    X^last) an extra start gets that many iterations and goes on only if it then lies
+    below X^last after as many (:func:`_screened`)."""
     t0 = time.perf_counter()
     x_s_db = check_params(x_s_db)
     starts = {"db": check_params(x_db)}
@@ -125,8 +128,10 @@ def fuse_dense(x_db, x_last, x_s_db, image, active, solver, orient=None,
         starts["last"] = check_params(x_last)
     if inertial_start:
         starts["inertial"] = x_s_db
-    for name, x in (extra or {}).items():
-        starts[name] = check_params(x)
+    extra = {name: check_params(x) for name, x in (extra or {}).items()}
+    screened = screen is not None and x_last is not None
+    if not screened:
+        starts.update(extra)
     inactive = np.ones(N_PARAMS, bool)
     inactive[active] = False
     if len(active) == 0:
@@ -135,8 +140,27 @@ def fuse_dense(x_db, x_last, x_s_db, image, active, solver, orient=None,
     solved = solver.solve_each([np.where(inactive, x_s_db, x) for x in starts.values()],
                                image, active, orient, prior)
     results = dict(zip(starts, solved))
+    if screened and extra:
+        results.update(_screened({name: np.where(inactive, x_s_db, x)
+                                  for name, x in extra.items()}, results["last"], screen,
+                                 image, active, solver, orient, prior))
     timings = {name: r.ms for name, r in results.items()}
     which = min(results, key=lambda k: (results[k].energy, k != "db"))
     params = np.where(inactive, x_s_db, results[which].params)
     timings["total"] = (time.perf_counter() - t0) * 1e3
     return FusionResult(params, results[which].energy, which, results, timings)
+
+
+def _screened(starts: dict, last, k: int, image, active, solver, orient, prior) -> dict:
+    """Solve ``starts`` ``k`` iterations each; those then below ``last`` (X^last's
+    solve) after as many iterations (its kept energy ``history[k]``; as started for
+    k = 0) go on for the rest.  Most arm starts lose at once: the database's arm
+    explains the frame worse than X^last's, and one start costs a whole solve."""
+    iters = len(last.history) - 1
+    first = solver.solve_each(list(starts.values()), image, active, orient, prior, n_iter=k)
+    ahead = {name: r.params for name, r in zip(starts, first) if r.energy < last.history[k]}
+    if not ahead or k == iters:
+        return {name: r for name, r in zip(starts, first) if name in ahead}
+    rest = solver.solve_each(list(ahead.values()), image, active, orient, prior,
+                             n_iter=iters - k)
+    return dict(zip(ahead, rest))

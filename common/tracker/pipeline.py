@@ -295,13 +295,14 @@ class Tracker:
             whole = self.segmenter.with_attached(seg)
             image = self.dense_image.observe(whole.mask, whole.points, whole.pixels, depth,
                                              scale)
-            arms = arm_starts(self.last, x_db, self._joint_positions,
-                              self.settings.dense.arm_gate) \
-                if self.settings.dense.arm_starts and aligned and self.last is not None else None
+            d = self.settings.dense
+            arms = arm_starts(self.last, x_db, self._joint_positions, d.arm_gate) \
+                if d.arm_starts != "off" and aligned and self.last is not None else None
             fused = fuse_dense(x_db, self.last, x_s, image, v.active, self.dense_starts, orient,
                                self.dense_solver.predict(self.last, self.before),
                                inertial_start=not aligned and found.inertial is not None
-                               and found.kind == "optical", extra=arms)
+                               and found.kind == "optical", extra=arms,
+                               screen=d.screen_iter if d.arm_starts == "screened" else None)
             final, energy = fused.params, fused.energy
         else:
             fused = fuse(x_db, self.last, x_s, obs, v, self.solver, orient)
