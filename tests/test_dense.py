@@ -417,18 +417,25 @@ def test_an_arm_start_is_the_last_pose_with_one_arm_of_the_database_pose(scene):
     assert arm_starts(scene.truth, scene.truth, joints, 0.0) == {}
 
 
-def test_late_fusion_takes_an_arm_of_the_database_pose(scene):
-    """X^last with its left arm far off, X^DB with that arm right and the body off:
-    neither whole start fits, the arm start does, and late fusion keeps it."""
-    from common.tracker.fusion import arm_starts, fuse_dense
-    solver = DenseSolver(scene.pose, scene.rig.intr)
+def _arm_swap_scene(scene):
+    """X^last with its left arm far off, X^DB with that arm right and the body off,
+    and the arm starts of the two."""
+    from common.tracker.fusion import arm_starts
     larm = _arm_columns("larm")
     last = scene.truth.copy()
     last[larm] += 1.0
     db = scene.truth.copy()
     body = np.setdiff1d(np.arange(6, N_PARAMS), larm)
     db[body] += np.random.default_rng(3).normal(0, 0.3, len(body))
-    arms = arm_starts(last, db, lambda x: scene.pose.joints(x)[0], 0.15)
+    return last, db, arm_starts(last, db, lambda x: scene.pose.joints(x)[0], 0.15)
+
+
+def test_late_fusion_takes_an_arm_of_the_database_pose(scene):
+    """X^last with its left arm far off, X^DB with that arm right and the body off:
+    neither whole start fits, the arm start does, and late fusion keeps it."""
+    from common.tracker.fusion import fuse_dense
+    solver = DenseSolver(scene.pose, scene.rig.intr)
+    last, db, arms = _arm_swap_scene(scene)
     assert "last+larm" in arms
     plain = fuse_dense(db, last, db, scene.image, ALL, solver)
     fused = fuse_dense(db, last, db, scene.image, ALL, solver, extra=arms)
@@ -444,21 +451,15 @@ def test_a_screened_start_goes_on_only_when_it_is_ahead_of_the_last_pose(scene):
     """Screened, an extra start that fits better than X^last after ``screen``
     iterations is solved in full and wins as it does unscreened; one that fits worse
     is dropped after them (absent from the results), whatever it might have reached."""
-    from common.tracker.fusion import arm_starts, fuse_dense
+    from common.tracker.fusion import fuse_dense
     solver = DenseSolver(scene.pose, scene.rig.intr)
-    larm = _arm_columns("larm")
-    last = scene.truth.copy()
-    last[larm] += 1.0
-    db = scene.truth.copy()
-    body = np.setdiff1d(np.arange(6, N_PARAMS), larm)
-    db[body] += np.random.default_rng(3).normal(0, 0.3, len(body))
-    good = arm_starts(last, db, lambda x: scene.pose.joints(x)[0], 0.15)
+    last, db, good = _arm_swap_scene(scene)
     for k in (0, 1):
         fused = fuse_dense(db, last, db, scene.image, ALL, solver, extra=good, screen=k)
         assert fused.which == "last+larm"
         assert len(fused.results["last+larm"].history) - 1 == solver.params.n_iter - k
     worse = scene.truth.copy()
-    worse[larm] += 1.5
+    worse[_arm_columns("larm")] += 1.5
     near = fuse_dense(db, scene.truth, db, scene.image, ALL, solver,
                       extra={"last+larm": worse}, screen=1)
     assert set(near.results) == {"db", "last"} and near.which == "last"
