@@ -22,6 +22,10 @@ from common.tracker.database import PoseDatabase
 
 ROOT = Path(__file__).resolve().parent.parent
 HANG_BOUND_S = 45.0   # a bound on a hang (start-up, cold caches), not a performance figure
+# A tracker given no actor tracks only once its calibration has 5 s of data and has
+# solved them on a worker thread beside the tracking: 17-23 s after its first frame on
+# this 2-core machine with a stack beside it, 42 s once in CI.  Also a bound on a hang.
+CALIBRATED_BOUND_S = 2 * HANG_BOUND_S
 STACK_CLIP = "cmu_mb/05/05_02.bvh.gz"   # the demo's dance: arms away from the body
 # The dancer's other takes (CMU subject 5) and a playground clip; the clip tracked,
 # 05_02, is held out (docs/database.md), as from the demo's full database.

@@ -29,7 +29,8 @@ from common.net.transport import (Keys, alive_services, free_port, loopback_args
                                   query_json)
 from common.tracker.database import PoseDatabase
 from common.wire import schema
-from stack import HANG_BOUND_S, STACK_DB_CLIPS as DB_CLIPS, TRACKER, Processes, wait_until
+from stack import (CALIBRATED_BOUND_S, HANG_BOUND_S, STACK_DB_CLIPS as DB_CLIPS, TRACKER,
+                   Processes, wait_until)
 
 WINDOW_S = 4.0        # poses watched while everything runs
 IMU_GONE_S = 0.5      # a frame this long after the IMU gateway stopped has no reading near it
@@ -115,7 +116,7 @@ def _scenario(procs: Processes, poses: Poses) -> dict:
     depth = ("gateway", "depth", "--source", "synthetic", "--name", "gwd")
     procs.start("depth", *depth)
     procs.start("imu", "gateway", "imu", "--source", "synthetic", "--name", "gwi")
-    assert poses.wait_for(0.0, "tracking"), "no pose in state tracking"
+    assert poses.wait_for(0.0, "tracking", CALIBRATED_BOUND_S), "no pose in state tracking"
 
     t0 = time.time() + 0.5
     time.sleep(WINDOW_S + 0.5)

@@ -51,7 +51,8 @@ from common import config
 from common.tracker.database import PoseDatabase
 from common.tracker.metrics import joint_errors
 from common.wire.recording import read_messages
-from stack import HANG_BOUND_S, STACK_DB_CLIPS, TRACKER, Processes, wait_until
+from stack import (CALIBRATED_BOUND_S, HANG_BOUND_S, STACK_DB_CLIPS, TRACKER, Processes,
+                   wait_until)
 
 ROOT = Path(__file__).resolve().parent.parent
 HOSTS = ("sensor", "tracker", "client")
@@ -229,15 +230,16 @@ def scenario(hosts, tmp_path_factory):
     return seen
 
 
-def _first_tracking(probe: Probe, since: float) -> dict | None:
-    """The first tracking pose received after ``since`` (None within the bound)."""
+def _first_tracking(probe: Probe, since: float,
+                    timeout: float = RECOVERY_BOUND_S * 2) -> dict | None:
+    """The first tracking pose received after ``since`` (None within ``timeout``)."""
     def hit():
         return next((p for p in probe.poses(since) if p["state"] == "tracking"), None)
-    return wait_until(hit, timeout=RECOVERY_BOUND_S * 2, step=0.1)
+    return wait_until(hit, timeout=timeout, step=0.1)
 
 
 def _steady(probe: Probe) -> dict:
-    first = _first_tracking(probe, 0.0)
+    first = _first_tracking(probe, 0.0, CALIBRATED_BOUND_S)   # the tracker has no actor
     assert first, "no tracking pose reached the client host"
     t0 = time.time() + 0.5
     time.sleep(WINDOW_S + 0.5)
