@@ -14,7 +14,8 @@ Run it pinned to one core:
 ``--variants dense/threads=1 dense/threads=2`` compares the dense stage's
 starts solved one after another and at once, ``dense/arm_starts=off dense
 dense/arm_starts=all`` the stage without its arm starts, screened (the default)
-and every one solved (``DenseParams.arm_starts``, ``screen_iter``); settings
+and every one solved (``DenseParams.arm_starts``, ``screen_iter``),
+``dense/arm_search=off`` without the cone's arm proposals (``arm_search``); settings
 join with commas (``dense/threads=2,arm_starts=off``).
 """
 from __future__ import annotations
@@ -36,7 +37,8 @@ from services.eval import track_recording
 
 def configuration(text: str) -> tuple[str, TrackerSettings]:
     """``VARIANT`` or ``VARIANT/KEY=VALUE,...`` (keys ``threads``, a count,
-    ``arm_starts``, off, screened or all, and ``screen_iter``, a count): a variant and
+    ``arm_starts``, off, screened or all, ``screen_iter``, a count, and ``arm_search``,
+    on or off): a variant and
     the settings it runs with."""
     name, _, rest = text.partition("/")
     if name not in NAMES:
@@ -50,10 +52,12 @@ def configuration(text: str) -> tuple[str, TrackerSettings]:
             dense = dataclasses.replace(dense, arm_starts=value)
         elif key == "screen_iter" and value.isdigit():
             dense = dataclasses.replace(dense, screen_iter=int(value))
+        elif key == "arm_search" and value in ("on", "off"):
+            dense = dataclasses.replace(dense, arm_search=value == "on")
         else:
             raise argparse.ArgumentTypeError(
-                f"expected VARIANT/threads=N, arm_starts={'|'.join(ARM_STARTS)} or "
-                f"screen_iter=N, got {text!r}")
+                f"expected VARIANT/threads=N, arm_starts={'|'.join(ARM_STARTS)}, "
+                f"screen_iter=N or arm_search=on|off, got {text!r}")
     return name, TrackerSettings(threads=threads, dense=dense)
 
 
@@ -78,7 +82,8 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--variants", nargs="+", default=["hdbi", "dense"],
                     help="variants, each VARIANT or VARIANT/KEY=VALUE,... with threads=N (the "
-                         "dense stage's threads), arm_starts=off|screened|all, screen_iter=N")
+                         "dense stage's threads), arm_starts=off|screened|all, screen_iter=N, "
+                         "arm_search=on|off")
     ap.add_argument("--recordings", type=Path,
                     default=config.cache_dir() / "benchmark/recordings")
     ap.add_argument("--rounds", type=int, default=3)

@@ -345,6 +345,11 @@ def local_to_params(root_pos: np.ndarray, local_rot: np.ndarray,
     return params
 
 
+def joint_angles(j: int, q: np.ndarray) -> np.ndarray:
+    """Angles (k,) of joint j's k DOFs for one local rotation q (4,)."""
+    return _project_joint(j, quat.canonical(np.asarray(q, dtype=np.float64)[None]))[0]
+
+
 def _project_joint(j: int, q: np.ndarray) -> np.ndarray:
     """Angles (N, k) of joint j's k DOFs for its local rotations q (N, 4), w >= 0."""
     spec = ROTATION_DOFS[JOINTS[j]]

@@ -531,10 +531,14 @@ def test_the_tracker_solves_arm_starts_only_when_asked(recording):
         return seen
 
     arms = {"last+larm", "last+rarm"}
+    cones = {"last+larm-cone", "last+rarm-cone"}   # the forearm cone's proposals
     on = starts(DenseParams(arm_starts="all", arm_gate=0.0))
     assert any(arms <= s for state, s in on if state == "tracking")
-    assert not any(arms & s for state, s in on if state != "tracking")   # after t0 only
-    assert not any(arms & s for _, s in starts(DenseParams(arm_starts="off")))
+    assert any(cones & s for state, s in on if state == "tracking")
+    assert not any((arms | cones) & s for state, s in on if state != "tracking")   # after t0
+    assert not any((arms | cones) & s for _, s in starts(DenseParams(arm_starts="off")))
+    assert not any(cones & s for _, s in starts(DenseParams(arm_starts="all",
+                                                              arm_search=False)))
     # Screened: some frames keep an arm start, most let them go.
     kept = [len(arms & s) for state, s in starts(DenseParams(arm_gate=0.0))
             if state == "tracking"]
@@ -551,6 +555,8 @@ def test_dense_settings_are_checked(scene):
         DenseSolver(scene.pose, scene.rig.intr, DenseParams(arm_gate=-0.1))
     with pytest.raises(EnergyError, match="arm_starts in"):
         DenseSolver(scene.pose, scene.rig.intr, DenseParams(arm_starts=True))
+    with pytest.raises(EnergyError, match="arm_search"):
+        DenseSolver(scene.pose, scene.rig.intr, DenseParams(arm_search="on"))
     with pytest.raises(EnergyError, match="screen_iter"):
         DenseSolver(scene.pose, scene.rig.intr, DenseParams(screen_iter=4))
     assert TrackerSettings().dense == DenseParams()

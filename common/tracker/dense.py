@@ -109,6 +109,9 @@ class DenseParams:
                                   #   more frame time), "screened" goes on only with those
                                   #   below X^last after screen_iter iterations, "off"
                                   #   makes none (docs/benchmark.md, "Arm starts")
+    arm_search: bool = True       # with the arm starts, also X^last with an arm at the
+                                  #   point of its forearm IMU's cone the depth data
+                                  #   support best (arm_search.propose), screened alike
     screen_iter: int = 1          # LM iterations an arm start gets before it must be
                                   #   below X^last (0: compared as they start)
     arm_gate: float = 0.15        # m: an arm start moving elbow and hand
@@ -265,7 +268,8 @@ def add_arm_starts_argument(parser) -> None:
     parser.add_argument("--arm-starts", nargs="?", const="all", choices=ARM_STARTS,
                         default=DenseParams.arm_starts, metavar="MODE",
                         help="dense: also start each frame's fit from the last pose with "
-                             "either arm of the database pose: screened (the default: "
+                             "either arm of the database pose, and with an arm where its "
+                             "forearm IMU's cone meets the depth data: screened (the default: "
                              "only those below the last pose after one iteration go on), "
                              "all (every one; MODE left out), off (docs/benchmark.md)")
 
@@ -396,6 +400,8 @@ def _check(p: DenseParams) -> None:
         bad.append("arm_gate")
     if p.arm_starts not in ARM_STARTS:
         bad.append(f"arm_starts in {ARM_STARTS}")
+    if not isinstance(p.arm_search, bool):
+        bad.append("arm_search a bool")
     if not (isinstance(p.screen_iter, int) and 0 <= p.screen_iter <= p.n_iter):
         bad.append("screen_iter in [0, n_iter]")
     w = p.weights

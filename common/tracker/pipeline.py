@@ -31,7 +31,7 @@ from common.body import FittedBody
 from common.camera import Intrinsics
 from common.sensors import IMU_BONE_INDEX, IMU_NAMES, MOUNTS
 from common.skeleton import N_PARAMS
-from common.tracker import lookup
+from common.tracker import arm_search, lookup
 from common.tracker.database import ActorDatabase
 from common.tracker.dense import DenseImage, DenseParams, DenseSolver, ThreadedSolver
 from common.tracker.drift import SENSOR_PARTS, DriftParams, HeadingCorrection
@@ -175,6 +175,17 @@ class Tracker:
     def _joint_positions(self, params: np.ndarray) -> np.ndarray:
         return self.model.joints(params)[0]
 
+    def _joint_rotations(self, params: np.ndarray) -> np.ndarray:
+        return self.model.joints(params)[1]
+
+    def _forearms(self, imu: ImuSample) -> np.ndarray:
+        """(2, 4) the forearm bones' camera-space rotations the IMUs read (NaN: none)."""
+        rows = [IMU_NAMES.index("larm"), IMU_NAMES.index("rarm")]
+        sensors = self.orientation.sensors_in_camera(imu.quat)[rows]
+        out = quat.mul(sensors, quat.conj(MOUNTS[rows]))
+        out[~imu.ok[rows]] = np.nan
+        return out
+
     def _bone_axes(self) -> np.ndarray | None:
         # The actor's bones, where the sensors are read in the model's bone frames:
         # on known mounts, or through the mounts estimated on this model.
@@ -298,6 +309,12 @@ class Tracker:
             d = self.settings.dense
             arms = arm_starts(self.last, x_db, self._joint_positions, d.arm_gate) \
                 if d.arm_starts != "off" and aligned and self.last is not None else None
+            # The cone needs the forearm's direction in the model's bone frame.
+            if arms is not None and d.arm_search and self._bone_axes() is not None:
+                arms.update(arm_search.propose(self.last, self._forearms(imu),
+                                               self._joint_positions, self._joint_rotations,
+                                               self.model.fitted.actor.offsets, image.z,
+                                               whole.mask, self.dense_image.intr))
             fused = fuse_dense(x_db, self.last, x_s, image, v.active, self.dense_starts, orient,
                                self.dense_solver.predict(self.last, self.before),
                                inertial_start=not aligned and found.inertial is not None
