@@ -468,6 +468,42 @@ def test_a_screened_start_goes_on_only_when_it_is_ahead_of_the_last_pose(scene):
     assert set(alone.results) == {"db", "x"}
 
 
+def test_the_choice_reads_the_temporal_term_robust(scene):
+    """Late fusion's choice energy is the solve's energy with its quadratic temporal
+    term (the kernel's, at the result) replaced by λ_t/P Σ ρ(d_k/σ_k), parameter by
+    parameter (a slow loop here); a start far from the prediction pays at most λ_t."""
+    solver = DenseSolver(scene.pose, scene.rig.intr)
+    w = solver.params.weights
+    prior = scene.truth.copy()
+    far = scene.truth.copy()
+    far[_arm_columns("larm")] += 1.5
+    for x0 in (scene.start, far):
+        r = solver.solve(x0, scene.image, ALL, prior=prior)
+        robust = quadratic = 0.0
+        for k in range(N_PARAMS):
+            turn = np.isfinite(solver._lo[k])
+            d = r.params[k] - prior[k]
+            d = (d + np.pi) % (2 * np.pi) - np.pi if turn else d
+            s2 = (d / (w.sigma_rot if turn else w.sigma_trans)) ** 2
+            robust += w.temporal / N_PARAMS * s2 / (1 + s2)
+            quadratic += w.temporal / N_PARAMS * s2
+        assert r.terms["temporal"] == pytest.approx(quadratic, rel=1e-9)
+        choice = solver.choice_energy(r, prior)
+        assert choice == pytest.approx(r.energy - quadratic + robust, rel=1e-9)
+        assert choice - (r.energy - r.terms["temporal"]) <= w.temporal
+    assert solver.choice_energy(r, None) == r.energy
+    # The starts of one frame are chosen by it: X^last far off the prediction's arm
+    # (the prediction followed it) loses to a start with the right arm, whose
+    # quadratic temporal term alone would have kept it out.
+    from common.tracker.fusion import fuse_dense
+    fused = fuse_dense(far, far, far, scene.image, ALL, solver, prior=far,
+                       extra={"last+larm": scene.truth})
+    good, bad = fused.results["last+larm"], fused.results["last"]
+    assert good.energy > bad.energy   # the quadratic term would keep X^last
+    assert fused.which == "last+larm"
+    assert solver.choice_energy(good, far) < solver.choice_energy(bad, far)
+
+
 def test_threaded_solves_equal_the_sequential_ones(scene):
     """Starts solved at once on threads (each with its own buffers and normal cache)
     give the poses and energies of solving them one after another, bit for bit."""

@@ -332,6 +332,23 @@ class DenseSolver:
                            dict(zip(TERM_NAMES, self.work.terms.tolist())),
                            self._history[:n_iter + 1].copy(), (time.perf_counter() - t0) * 1e3)
 
+    def choice_energy(self, result: DenseResult, prior: np.ndarray | None) -> float:
+        """What late fusion compares: ``result``'s energy with its temporal term robust,
+        λ_t/P Σ ρ((X_k − X̂_k)/σ_k) with ρ(s) = s²/(1+s²), in place of the quadratic
+        the solve minimised.  The quadratic holds a solve near the prediction; between
+        starts it presumes the prediction right, and charges a start that leaves it
+        (an arm the last pose carried wrongly, put back) without bound; robust, a
+        parameter far off costs at most λ_t/P."""
+        if prior is None:
+            return result.energy
+        w = self.params.weights
+        d = result.params - check_params(prior)
+        rot = np.isfinite(self._lo)
+        d[rot] = np.mod(d[rot] + np.pi, 2 * np.pi) - np.pi
+        s2 = (d / np.where(rot, w.sigma_rot, w.sigma_trans)) ** 2
+        robust = w.temporal / len(d) * float(np.sum(s2 / (1.0 + s2)))
+        return result.energy - result.terms["temporal"] + robust
+
     def solve_each(self, starts, image: kernel.Image, active, orient: Orient | None = None,
                    prior: np.ndarray | None = None,
                    n_iter: int | None = None) -> list[DenseResult]:
@@ -358,6 +375,7 @@ class ThreadedSolver:
         if not (isinstance(threads, int) and threads >= 2):
             raise EnergyError(f"a threaded solver needs 2 threads or more, got {threads!r}")
         self.solver = solver
+        self.choice_energy = solver.choice_energy
         self._twins = [solver] + [solver.twin() for _ in range(threads - 1)]
         h, w = solver.intr.height, solver.intr.width
         self._caches = [(np.zeros((h, w, 3)), np.zeros((h, w), np.int64))

@@ -120,7 +120,9 @@ def fuse_dense(x_db, x_last, x_s_db, image, active, solver, orient=None,
     ``inertial_start`` X_S^DB is a third start (before t0, when X^DB is the optical
     hit); ``extra`` names more starts (:func:`arm_starts`).  With ``screen`` (and
     X^last) an extra start gets that many iterations and goes on only if it then lies
-    below X^last after as many (:func:`_screened`)."""
+    below X^last after as many (:func:`_screened`).  The lowest energy wins with its
+    temporal term read robust (``DenseSolver.choice_energy``); the energy reported is
+    the solve's own."""
     t0 = time.perf_counter()
     x_s_db = check_params(x_s_db)
     starts = {"db": check_params(x_db)}
@@ -145,7 +147,8 @@ def fuse_dense(x_db, x_last, x_s_db, image, active, solver, orient=None,
                                   for name, x in extra.items()}, results["last"], screen,
                                  image, active, solver, orient, prior))
     timings = {name: r.ms for name, r in results.items()}
-    which = min(results, key=lambda k: (results[k].energy, k != "db"))
+    # The choice reads the temporal term robust (DenseSolver.choice_energy).
+    which = min(results, key=lambda k: (solver.choice_energy(results[k], prior), k != "db"))
     params = np.where(inactive, x_s_db, results[which].params)
     timings["total"] = (time.perf_counter() - t0) * 1e3
     return FusionResult(params, results[which].energy, which, results, timings)
