@@ -72,8 +72,11 @@ def _support_reference(points, z, mask, intr):
     for cand in points.reshape(-1, points.shape[-2], 3):
         score = 0
         for p in cand:
+            if p[2] <= 0:
+                score -= 2
+                continue
             u, v = np.rint(intr.project(p)).astype(int)
-            if p[2] <= 0 or not (0 <= u < intr.width and 0 <= v < intr.height):
+            if not (0 <= u < intr.width and 0 <= v < intr.height):
                 score -= 2
             elif z[v, u] > 0 and p[2] < z[v, u] - SLACK:
                 score -= 2
@@ -92,6 +95,7 @@ def test_support_equals_a_point_by_point_reference(boxer):
     points = np.column_stack([rng.uniform(-1.2, 1.2, 400), rng.uniform(-1.0, 1.2, 400),
                               rng.uniform(1.5, 4.5, 400)]).reshape(100, 4, 3)
     points[::7, 0, 2] = -0.5   # behind the camera
+    points[::9, 1, 2] = 0.0    # at its centre
     np.testing.assert_array_equal(arm_search.support(points, z, mask, rig.intr),
                                   _support_reference(points, z, mask, rig.intr))
 

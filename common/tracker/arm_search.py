@@ -82,7 +82,8 @@ def support(points: np.ndarray, z: np.ndarray, mask: np.ndarray, intr: Intrinsic
     """Per candidate (…, K, 3) points: how many lie on the observed person, less
     twice how many the data rule out (seen through, or off the person with
     background behind)."""
-    uv = np.rint(intr.project(points)).astype(np.int64)
+    with np.errstate(divide="ignore", invalid="ignore"):   # z <= 0 is ruled out below
+        uv = np.rint(intr.project(points)).astype(np.int64)
     inside = (uv[..., 0] >= 0) & (uv[..., 0] < intr.width) & (uv[..., 1] >= 0) \
         & (uv[..., 1] < intr.height) & (points[..., 2] > 0)
     u = np.clip(uv[..., 0], 0, intr.width - 1)
