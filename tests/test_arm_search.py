@@ -28,8 +28,9 @@ def _forearm_direction(pose, x, arm=LEFT):
 
 
 def test_aim_puts_the_upper_arm_and_the_forearm_where_asked(boxer):
-    """For poses across the arm's range, ``aim`` points the upper arm along u and
-    the forearm along d, the elbow bent by their angle, the rest of X unchanged."""
+    """For directions across the arm's range, ``aim`` points the upper arm along u
+    and the forearm along d (the hinge's angle solved for their bend), and leaves the
+    rest of X as it was."""
     rig, pose, truth, _, _ = boxer
     offsets = rig.body.actor.offsets
     rng = np.random.default_rng(4)
@@ -101,10 +102,11 @@ def test_support_equals_a_point_by_point_reference(boxer):
 
 
 def test_a_wrong_arm_gets_a_proposal_near_the_truth(boxer):
-    """X^last with the left arm straight along its forearm's direction (the elbow
-    where the person's hand is aimed from): the proposal, read off the rendered
-    truth, bends the arm back near the truth's; X^last's right arm, already where
-    the data put it, gets none."""
+    """X^last with the left arm held straight along the forearm's true direction
+    (the sensor agrees, the elbow and hand are far off): the proposal, read off the
+    rendered truth with the true forearm rotations as the IMUs' readings, bends the
+    arm back near the truth's; X^last's right arm, already where the data put it,
+    gets none."""
     rig, pose, truth, depth_m, mask = boxer
     offsets = rig.body.actor.offsets
     rot = lambda p: pose.joints(p)[1]   # noqa: E731
